@@ -1,0 +1,1 @@
+"""Thin wrappers that insert a decorruptor into agents and environments without editing them."""

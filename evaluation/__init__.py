@@ -1,0 +1,1 @@
+"""Evaluation: test corruptions, metrics, the embedded benchmark world, the harness, reports."""

@@ -1,0 +1,91 @@
+"""The backbone-agnostic decorruptor interface and frame checking.
+
+A decorruptor sits in an agent's observation path: at each step it takes the (possibly corrupted)
+camera frame and the atomic action that led to it, and returns a cleaned frame of the same shape.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+from flowdec.actions import AtomicAction
+from flowdec.errors import FrameError
+from flowdec.registry import Registry
+
+
+def check_frame(frame: object, name: str = "frame") -> np.ndarray:
+    """Return ``frame`` if it is an HxWx3 uint8 RGB numpy array, else raise :class:`FrameError`."""
+    if not isinstance(frame, np.ndarray):
+        raise FrameError(f"{name} must be a numpy array, got {type(frame).__name__}")
+    if frame.dtype != np.uint8:
+        raise FrameError(f"{name} must have dtype uint8, got {frame.dtype}")
+    if frame.ndim != 3:
+        raise FrameError(f"{name} must be HxWx3, got shape {frame.shape}")
+    if frame.shape[2] != 3:
+        raise FrameError(f"{name} must have 3 RGB channels, got shape {frame.shape}")
+    if frame.shape[0] == 0 or frame.shape[1] == 0:
+        raise FrameError(f"{name} is empty: shape {frame.shape}")
+    return frame
+
+
+def check_action(action: object) -> AtomicAction | None:
+    """Return ``action`` if it is an :class:`AtomicAction` or None, else raise TypeError."""
+    if action is not None and not isinstance(action, AtomicAction):
+        raise TypeError(f"action must be an AtomicAction or None, got {action!r}")
+    return action
+
+
+class Decorruptor(abc.ABC):
+    """Cleans each camera frame before the agent sees it.
+
+    Subclasses implement :meth:`_decorrupt` (and :meth:`reset` if they keep episode state);
+    :meth:`decorrupt` checks the input and output.
+    """
+
+    #: Registered name, used by the harness and the CLI.
+    name: str = "decorruptor"
+
+    def reset(self) -> None:
+        """Start a new episode: forget any temporal state."""
+
+    def decorrupt(self, frame: np.ndarray, action: AtomicAction | None = None) -> np.ndarray:
+        """Clean one frame.
+
+        Args:
+            frame: HxWx3 uint8 RGB camera frame (possibly corrupted).
+            action: the atomic action executed between the previous frame and this one;
+                None on the first frame of an episode.
+
+        Returns:
+            HxWx3 uint8 RGB frame of the same shape.
+        """
+        check_frame(frame)
+        check_action(action)
+        out = self._decorrupt(frame, action)
+        if not isinstance(out, np.ndarray) or out.shape != frame.shape or out.dtype != np.uint8:
+            raise FrameError(
+                f"{type(self).__name__} returned {getattr(out, 'shape', type(out))} "
+                f"{getattr(out, 'dtype', '')}, expected {frame.shape} uint8"
+            )
+        return out
+
+    @abc.abstractmethod
+    def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
+        """Clean a checked frame; see :meth:`decorrupt`."""
+
+
+class IdentityDecorruptor(Decorruptor):
+    """Returns each frame unchanged (a copy): the unwrapped arm of a benchmark."""
+
+    name = "identity"
+
+    def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
+        return frame.copy()
+
+
+#: Decorruptor factories by name: ``DECORRUPTORS.get(name)(**kwargs) -> Decorruptor``.
+#: The harness and CLI also accept an import path ``package.module:Class``.
+DECORRUPTORS = Registry("decorruptor")
+DECORRUPTORS.register("identity", IdentityDecorruptor)

@@ -1,0 +1,73 @@
+"""A small name -> object registry used for dialects, corruptions, decorruptors and agents.
+
+Registered by decorator with an explicit name; a duplicate name is an error; an unknown name is an
+error that lists the known ones. ``resolve`` also accepts an import path ``package.module:attr``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Iterator
+from typing import Generic, TypeVar
+
+from flowdec.errors import RegistryError
+
+T = TypeVar("T")
+
+
+class Registry(Generic[T]):
+    """Names mapped to objects of one kind (``kind`` appears in error messages)."""
+
+    def __init__(self, kind: str):
+        self.kind = kind
+        self._items: dict[str, T] = {}
+
+    def register(self, name: str, obj: T | None = None) -> Callable[[T], T] | T:
+        """Register ``obj`` under ``name``; without ``obj``, return a decorator."""
+        if obj is None:
+
+            def decorator(target: T) -> T:
+                self.register(name, target)
+                return target
+
+            return decorator
+        if not isinstance(name, str) or not name:
+            raise RegistryError(f"{self.kind} name must be a non-empty string, got {name!r}")
+        if name in self._items:
+            raise RegistryError(f"{self.kind} {name!r} is already registered")
+        self._items[name] = obj
+        return obj
+
+    def unregister(self, name: str) -> None:
+        self._items.pop(name, None)
+
+    def get(self, name: str) -> T:
+        """The object registered as ``name``; unknown names raise :class:`RegistryError`."""
+        try:
+            return self._items[name]
+        except KeyError:
+            known = ", ".join(sorted(self._items)) or "none"
+            raise RegistryError(f"unknown {self.kind} {name!r}; known: {known}") from None
+
+    def resolve(self, name_or_path: str) -> T:
+        """A registered name, or an import path ``package.module:attr``."""
+        if ":" in name_or_path:
+            module_name, _, attr = name_or_path.partition(":")
+            try:
+                module = importlib.import_module(module_name)
+                return getattr(module, attr)
+            except (ImportError, AttributeError) as err:
+                raise RegistryError(f"cannot import {self.kind} {name_or_path!r}: {err}") from err
+        return self.get(name_or_path)
+
+    def names(self) -> list[str]:
+        return sorted(self._items)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._items
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.names())
+
+    def __len__(self) -> int:
+        return len(self._items)
