@@ -75,7 +75,8 @@ class AtomicAction(enum.Enum):
         for action in cls:
             if action.embedding_id == embedding_id:
                 return action
-        raise ConfigError(f"no atomic action has embedding id {embedding_id} (known: 0-{NUM_IDS - 1})")
+        known = f"0-{NUM_IDS - 1}"
+        raise ConfigError(f"no atomic action has embedding id {embedding_id} (known: {known})")
 
     @classmethod
     def from_habitat_id(cls, habitat_id: int, turn_unit: int = 15) -> AtomicAction:

@@ -47,7 +47,7 @@ class Decorruptor(abc.ABC):
     #: Registered name, used by the harness and the CLI.
     name: str = "decorruptor"
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 -- stateless decorruptors need not override it
         """Start a new episode: forget any temporal state."""
 
     def decorrupt(self, frame: np.ndarray, action: AtomicAction | None = None) -> np.ndarray:

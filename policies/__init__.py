@@ -1,1 +1,1 @@
-"""Navigation policies: mock LLM policies for tests, scripted/random text policies, learned agents."""
+"""Navigation policies: mock LLM policies for tests, scripted and random text policies, agents."""
