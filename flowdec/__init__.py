@@ -20,10 +20,22 @@ from flowdec.errors import (
     FrameError,
     RegistryError,
 )
+from flowdec.hookspecs import hookimpl
+from flowdec.parser import ActionCommand, ParsedAction, parse_action
+from flowdec.plugins import (
+    end_episode,
+    get_plugin_manager,
+    install,
+    new_plugin_manager,
+    observe,
+    start_episode,
+    uninstall,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "ActionCommand",
     "ActionParseError",
     "AtomicAction",
     "CheckpointError",
@@ -32,6 +44,16 @@ __all__ = [
     "FlowDecError",
     "FrameError",
     "IdentityDecorruptor",
+    "ParsedAction",
     "RegistryError",
     "check_frame",
+    "end_episode",
+    "get_plugin_manager",
+    "hookimpl",
+    "install",
+    "new_plugin_manager",
+    "observe",
+    "parse_action",
+    "start_episode",
+    "uninstall",
 ]
