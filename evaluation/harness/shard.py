@@ -1,0 +1,165 @@
+"""Running a whole evaluation: plan, manifest, resume, shards over worker processes (or Ray).
+
+Shards are disjoint round-robin slices of the units still to run, so together they cover every
+episode of every arm exactly once; each worker appends to its own ``results/part-*.jsonl``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from evaluation.harness.components import load_run_episodes
+from evaluation.harness.config import EvalConfig
+from evaluation.harness.manifest import build_manifest, write_or_check_manifest
+from evaluation.harness.results import ResultStore
+from evaluation.harness.runner import RunContext, run_unit
+from evaluation.harness.units import Unit, plan_units
+from flowdec.errors import ConfigError
+
+
+def shard_units(units: Sequence[Unit], num_shards: int) -> list[list[Unit]]:
+    """Round-robin shards: disjoint, covering every unit exactly once, sizes within one."""
+    if not isinstance(num_shards, int) or num_shards < 1:
+        raise ConfigError(f"number of shards must be a positive integer, got {num_shards!r}")
+    return [list(units[i::num_shards]) for i in range(num_shards)]
+
+
+def check_cover(units: Sequence[Unit], shards: Sequence[Sequence[Unit]]) -> None:
+    """Raise :class:`ConfigError` unless ``shards`` hold every unit exactly once."""
+    seen: dict[tuple, int] = {}
+    for shard in shards:
+        for u in shard:
+            seen[u.key] = seen.get(u.key, 0) + 1
+    dup = [k for k, n in seen.items() if n > 1]
+    missing = [u.key for u in units if u.key not in seen]
+    extra = set(seen) - {u.key for u in units}
+    if dup or missing or extra:
+        raise ConfigError(
+            f"shards do not cover the units exactly once: {len(dup)} duplicated, "
+            f"{len(missing)} missing, {len(extra)} unknown (e.g. {(dup + missing)[:3]})"
+        )
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What :func:`run_eval` did: units planned, already finished, run now; elapsed seconds."""
+
+    run_dir: Path
+    planned: int
+    skipped: int
+    ran: int
+    seconds: float
+
+
+def _frames_episode(config: EvalConfig, episodes: list[Any]) -> set[str]:
+    if config.save_frames:
+        return set(config.save_frames)
+    return {str(episodes[0].episode_id)} if episodes else set()
+
+
+def run_units(
+    config: EvalConfig,
+    run_dir: Path,
+    unit_keys: list[tuple[str, str, str]],
+    part: str,
+    progress: bool = True,
+    position: int = 0,
+) -> int:
+    """Worker entry point: run the given units (by key) and append each record as it finishes."""
+    if int(os.environ.get("FLOWDEC_WORKER_THREADS", "0")) > 0:
+        import torch
+
+        torch.set_num_threads(int(os.environ["FLOWDEC_WORKER_THREADS"]))
+    ctx = RunContext(config, run_dir=Path(run_dir)).setup()
+    wanted = set(unit_keys)
+    units = [u for u in plan_units(config, ctx.episodes) if u.key in wanted]
+    store = ResultStore(run_dir)
+    keep_frames = _frames_episode(config, ctx.episodes)
+    try:
+        bar = tqdm(units, desc=f"eval {part}", position=position, disable=not progress, leave=False)
+        for unit in bar:
+            bar.set_postfix_str(f"{unit.arm.decorruptor}/{unit.arm.corruption}")
+            record = run_unit(unit, ctx, save_frames=unit.episode_id in keep_frames)
+            store.append(record, part=part)
+    finally:
+        ctx.close()
+    return len(units)
+
+
+def _run_ray(config: EvalConfig, run_dir: Path, shards: list[list[Unit]], tag: str) -> int:
+    try:
+        import ray
+    except ImportError as err:
+        raise ConfigError("Ray fan-out needs the ray package: pip install 'flowdec[ray]'") from err
+    if not ray.is_initialized():
+        ray.init(address=os.environ.get("RAY_ADDRESS") or None)
+    remote = ray.remote(run_units)
+    futures = [
+        remote.remote(config, run_dir, [u.key for u in shard], f"{tag}-{i}", False)
+        for i, shard in enumerate(shards)
+        if shard
+    ]
+    return sum(ray.get(futures))
+
+
+def run_eval(
+    config: EvalConfig,
+    run_dir: str | Path,
+    workers: int = 1,
+    use_ray: bool = False,
+    limit: int | None = None,
+    progress: bool = True,
+) -> RunSummary:
+    """Run (or resume) the evaluation ``config`` into ``run_dir``.
+
+    Args:
+        config: what to run.
+        run_dir: output folder (manifest.json, results/, frames/).
+        workers: worker processes (or Ray tasks with ``use_ray``) sharing the remaining units.
+        use_ray: fan the shards out over a Ray cluster (``pip install 'flowdec[ray]'``).
+        limit: run at most this many of the remaining units (then stop; a later call resumes).
+        progress: show tqdm progress bars.
+    """
+    run_dir = Path(run_dir)
+    start = time.perf_counter()
+    episodes = load_run_episodes(config)
+    units = plan_units(config, episodes)
+    write_or_check_manifest(run_dir, build_manifest(config, episodes, units))
+    finished = ResultStore(run_dir).finished_keys()
+    todo = [u for u in units if u.key not in finished]
+    if limit is not None:
+        todo = todo[: max(0, limit)]
+    skipped = len(units) - len([u for u in units if u.key not in finished])
+    tag = time.strftime("%Y%m%dT%H%M%S") + f"-{os.getpid()}"
+    if not todo:
+        ran = 0
+    elif use_ray:
+        ran = _run_ray(config, run_dir, shard_units(todo, max(1, workers)), tag)
+    elif workers <= 1:
+        ran = run_units(config, run_dir, [u.key for u in todo], f"{tag}-0", progress)
+    else:
+        shards = [s for s in shard_units(todo, workers) if s]
+        check_cover(todo, shards)
+        cores = os.cpu_count() or 1
+        os.environ["FLOWDEC_WORKER_THREADS"] = str(max(1, cores // len(shards)))
+        try:
+            with ProcessPoolExecutor(len(shards), mp_context=get_context("spawn")) as pool:
+                futures = [
+                    pool.submit(
+                        run_units, config, run_dir, [u.key for u in s], f"{tag}-{i}", progress, i
+                    )
+                    for i, s in enumerate(shards)
+                ]
+                ran = sum(f.result() for f in futures)
+        finally:
+            os.environ.pop("FLOWDEC_WORKER_THREADS", None)
+    return RunSummary(run_dir, len(units), skipped, ran, time.perf_counter() - start)

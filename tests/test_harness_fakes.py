@@ -1,0 +1,191 @@
+"""Small fakes for the harness tests: an env following the world contract, episodes, an agent.
+
+The env is a flat plane with the goal a few metres ahead; its frames are a pattern that depends on
+the pose, its depth a constant wall. The agent reads the frame (its brightness decides between
+forward and a turn), so corruptions change what it does; with a seeded random draw now and then,
+and an occasional unparsable output, results test the harness's seeding and counting.
+Import paths ``test_harness_fakes:FakeEnv`` etc. work in worker processes too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flowdec.actions import AtomicAction
+from flowdec.decorruptor import Decorruptor
+
+
+@dataclass(frozen=True)
+class FakeEpisode:
+    episode_id: str
+    scene_id: str
+    start_position: tuple[float, float, float]
+    start_rotation: tuple[float, float, float, float]
+    goals: tuple[dict, ...]
+    instruction_text: str
+    reference_path: tuple[tuple[float, float, float], ...]
+
+
+def fake_episodes(split: str, num_episodes: int | None = None) -> list[FakeEpisode]:
+    """Deterministic episodes: the goal 1-2.5 m straight ahead of the start."""
+    n = 6 if num_episodes is None else num_episodes
+    out = []
+    for i in range(n):
+        start = (0.5 * i, 0.0, 0.0)
+        goal = (0.5 * i, 0.0, 1.0 + 0.25 * (i % 7))
+        ref = tuple((start[0], 0.0, z) for z in np.linspace(start[2], goal[2], 4))
+        out.append(
+            FakeEpisode(
+                episode_id=str(100 + i),
+                scene_id=f"fake-{i % 2:05d}",
+                start_position=start,
+                start_rotation=(0.0, 0.0, 0.0, 1.0),
+                goals=({"position": goal, "radius": 0.5},),
+                instruction_text=f"walk forward to the goal number {i}",
+                reference_path=ref,
+            )
+        )
+    return out
+
+
+class FakeEnv:
+    """Follows the world contract's VLNEnv interface, with tiny frames and no rendering."""
+
+    def __init__(self, frame_size: int = 16, turn_unit: int = 15, max_steps: int = 30):
+        self.frame_size = frame_size
+        self.turn_unit = turn_unit
+        self.max_steps = max_steps
+        f = frame_size / 2.0
+        self.intrinsics = np.array([[f, 0, f - 0.5], [0, f, f - 0.5], [0, 0, 1.0]])
+        self.episode = None
+        self.closed = False
+
+    def reset(self, episode: FakeEpisode) -> dict:
+        self.episode = episode
+        self.position = np.array(episode.start_position, dtype=np.float64)
+        self.heading = 0.0
+        self.episode_over = False
+        self.called_stop = False
+        self.steps = 0
+        self.path = [self.position.copy()]
+        return self._obs()
+
+    def step(self, action: AtomicAction) -> dict:
+        if self.episode_over:
+            raise RuntimeError("episode is over")
+        if action is AtomicAction.STOP:
+            self.called_stop = True
+            self.episode_over = True
+        elif action is AtomicAction.FORWARD_25:
+            self.position = self.position + 0.25 * np.array(
+                [-math.sin(self.heading), 0.0, math.cos(self.heading)]
+            )
+        else:
+            if abs(action.turn_deg) != self.turn_unit:
+                raise ValueError(f"turn unit is {self.turn_unit}, got {action}")
+            self.heading += math.radians(action.turn_deg)
+        self.steps += 1
+        if self.steps >= self.max_steps:
+            self.episode_over = True
+        self.path.append(self.position.copy())
+        return self._obs()
+
+    def geodesic_distance(self, position=None) -> float:
+        p = self.position if position is None else np.asarray(position)
+        goal = np.asarray(self.episode.goals[0]["position"])
+        return float(np.linalg.norm(goal - p))
+
+    def _obs(self) -> dict:
+        s = self.frame_size
+        yy, xx = np.mgrid[0:s, 0:s]
+        phase = self.heading * 4.0 + self.position[2] * 3.0
+        d = self.geodesic_distance()
+        base = 60 + 140 * max(0.0, 1.0 - d / 3.0) * (abs(math.cos(self.heading)) ** 4)
+        r = (base + 40 * np.sin(xx / 3.0 + phase)).clip(0, 255)
+        g = np.full((s, s), base).clip(0, 255)
+        b = (base + 40 * np.cos(yy / 4.0 - phase)).clip(0, 255)
+        rgb = np.stack([r, g, b], axis=-1).astype(np.uint8)
+        pose = np.eye(4)
+        pose[:3, 3] = self.position
+        c, si = math.cos(self.heading), math.sin(self.heading)
+        pose[:3, :3] = np.array([[c, 0, -si], [0, 1, 0], [si, 0, c]]) @ np.diag([1, -1, 1])
+        return {
+            "rgb": rgb,
+            "depth": np.full((s, s), 2.0, dtype=np.float32),
+            "pose": pose,
+            "instruction": {"text": self.episode.instruction_text},
+        }
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class FakeAgent:
+    """A NaVid-signature agent whose action depends on the frame it is shown."""
+
+    def __init__(self, turn_unit: int = 15, seed: int = 0, noise: float = 0.15):
+        self.turn_unit = turn_unit
+        self.noise = noise
+        self.rng = np.random.default_rng(seed)
+        self.history: list[np.ndarray] = []
+        self.num_unparsable = 0
+
+    def seed(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        self.history = []
+
+    def act(self, observations: dict, info: dict, episode_id: str) -> dict:
+        frame = observations["rgb"]
+        self.history.append(frame)
+        green = float(frame[..., 1].mean())
+        draw = self.rng.random()
+        if draw < 0.05:
+            self.num_unparsable += 1
+            return {"action": int(self.rng.integers(1, 4))}
+        if draw < self.noise:
+            return {"action": int(self.rng.integers(1, 4))}
+        if green > 185:
+            return {"action": 0}
+        return {"action": 1 if green > 90 else 2}
+
+
+def fake_agent(env, turn_unit: int = 15, seed: int = 0, **kwargs) -> FakeAgent:
+    return FakeAgent(turn_unit=turn_unit, seed=seed, **kwargs)
+
+
+class Darken(Decorruptor):
+    """A decorruptor that changes frames (halves them), to tell wrapped from unwrapped."""
+
+    name = "darken"
+
+    def __init__(self, device: str = "cpu"):
+        self.calls = 0
+
+    def _decorrupt(self, frame, action):
+        self.calls += 1
+        return (frame // 2).astype(np.uint8)
+
+
+def test_fake_env_follows_the_contract():
+    env = FakeEnv(frame_size=16)
+    ep = fake_episodes("val_unseen", 1)[0]
+    obs = env.reset(ep)
+    assert obs["rgb"].shape == (16, 16, 3) and obs["rgb"].dtype == np.uint8
+    assert obs["depth"].shape == (16, 16) and obs["depth"].dtype == np.float32
+    assert obs["pose"].shape == (4, 4)
+    d0 = env.geodesic_distance()
+    env.step(AtomicAction.FORWARD_25)
+    assert env.geodesic_distance() == pytest_approx(d0 - 0.25)
+    env.step(AtomicAction.STOP)
+    assert env.episode_over and env.called_stop and len(env.path) == 3
+
+
+def pytest_approx(x):
+    import pytest
+
+    return pytest.approx(x, abs=1e-9)
