@@ -115,11 +115,10 @@ class DecorruptorPlugin:
     replaces ``"rgb"`` with ``decorruptor.decorrupt(rgb, action)`` in a new mapping.
     """
 
-    def __init__(self, decorruptor: Decorruptor, rgb_key: str = "rgb"):
+    def __init__(self, decorruptor: Decorruptor):
         if not isinstance(decorruptor, Decorruptor):
             raise TypeError(f"expected a flowdec.Decorruptor, got {type(decorruptor).__name__}")
         self.decorruptor = decorruptor
-        self.rgb_key = rgb_key
 
     def __repr__(self) -> str:
         return f"DecorruptorPlugin({type(self.decorruptor).__name__})"
@@ -132,8 +131,8 @@ class DecorruptorPlugin:
     def flowdec_transform_observation(
         self, observation: Mapping[str, Any], action: AtomicAction | None
     ) -> dict[str, Any]:
-        clean = self.decorruptor.decorrupt(observation[self.rgb_key], action)
-        return {**observation, self.rgb_key: clean}
+        clean = self.decorruptor.decorrupt(observation["rgb"], action)
+        return {**observation, "rgb": clean}
 
 
 def install(
@@ -227,7 +226,8 @@ def transform_observation(
     other hook is called.
 
     Args:
-        observation: a mapping with ``rgb_key`` -> HxWx3 uint8 RGB frame (not changed).
+        observation: a mapping with ``rgb_key`` -> HxWx3 uint8 RGB frame (not changed). The
+            hooks always see the frame under ``"rgb"``; it comes back under ``rgb_key``.
         action: the atomic action that led to this observation, or None.
 
     Returns:
@@ -238,6 +238,14 @@ def transform_observation(
     """
     if not isinstance(observation, Mapping):
         raise FrameError(f"observation must be a mapping or a frame, got {type(observation)}")
+    if rgb_key != "rgb":  # hooks always see the frame under "rgb"
+        if "rgb" in observation:
+            raise FrameError(f"observation has both {rgb_key!r} and 'rgb' keys")
+        if rgb_key not in observation:
+            raise FrameError(f"observation has no {rgb_key!r} key; keys: {sorted(observation)}")
+        inner = {("rgb" if k == rgb_key else k): v for k, v in observation.items()}
+        out = transform_observation(inner, action, plugin_manager=plugin_manager)
+        return {(rgb_key if k == "rgb" else k): v for k, v in out.items()}
     if rgb_key not in observation:
         raise FrameError(
             f"observation has no {rgb_key!r} key; keys: {sorted(map(str, observation))}"
