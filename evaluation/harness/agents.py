@@ -24,6 +24,8 @@ import inspect
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from flowdec.errors import ConfigError, RegistryError
 from flowdec.registry import Registry
 
@@ -55,33 +57,105 @@ def _import(module: str, attr: str, what: str) -> Any:
 @AGENTS.register("oracle-text")
 def oracle_text(env: Any, turn_unit: int = 15, seed: int = 0, **kwargs: Any) -> Any:
     """The privileged upper bound: the oracle's shortest-path actions as NaVid text."""
-    cls = _import("policies.oracle_text", "OracleTextPolicy", "oracle-text")
-    return call_with_accepted(cls, env, turn_unit=turn_unit, seed=seed, **kwargs)
+    module = importlib.import_module("policies.oracle_text")
+    factory = (
+        getattr(module, "OracleTextAgent", None)
+        or getattr(module, "make_oracle_agent", None)
+        or getattr(module, "OracleTextPolicy", None)
+    )
+    if factory is None:
+        raise RegistryError("policies.oracle_text has no OracleTextAgent / OracleTextPolicy")
+    agent = call_with_accepted(factory, env, turn_unit=turn_unit, seed=seed, **kwargs)
+    if not callable(getattr(agent, "act", None)) and callable(getattr(agent, "next_text", None)):
+        text_agent = _import("policies.text_policies", "TextAgent", "oracle-text")
+        agent = text_agent(agent, turn_unit=turn_unit)
+    return agent
+
+
+def _seeded_lm_agent_class() -> type:
+    base = _import("policies.lm_agent", "LMNavAgent", "lm-agent")
+
+    class SeededLMNavAgent(base):  # type: ignore[misc, valid-type]
+        """LMNavAgent whose fallback draws restart from a per-episode seed."""
+
+        def seed(self, seed: int) -> None:
+            self._rng = np.random.default_rng(seed)
+
+        @property
+        def num_unparsable(self) -> int:
+            return int(self.stats["parse_failures"])
+
+    return SeededLMNavAgent
 
 
 @AGENTS.register("lm-agent")
-def lm_agent(env: Any, turn_unit: int = 15, seed: int = 0, **kwargs: Any) -> Any:
+def lm_agent(
+    env: Any,
+    turn_unit: int = 15,
+    seed: int = 0,
+    checkpoint: str | None = None,
+    device: str | None = None,
+    on_parse_error: str = "forward",
+) -> Any:
     """The learned LM agent (frames + instruction -> NaVid text), from its shipped checkpoint
-    or ``checkpoint=<folder>``."""
-    module = importlib.import_module("policies.lm_agent")
-    loader = getattr(module, "load_default_agent", None) or getattr(module, "load_agent", None)
-    if loader is None:
-        raise RegistryError("policies.lm_agent has no load_default_agent / load_agent")
-    return call_with_accepted(loader, turn_unit=turn_unit, seed=seed, **kwargs)
+    (``policies/pretrained/lm-agent``) or ``checkpoint=<folder>``."""
+    cls = _seeded_lm_agent_class()
+    agent = cls.from_pretrained(checkpoint, device=device, on_parse_error=on_parse_error, seed=seed)
+    unit = getattr(agent.config, "turn_unit", turn_unit)
+    if unit != turn_unit:
+        raise ConfigError(
+            f"the LM agent's checkpoint turns {unit} degrees but the run uses turn_unit="
+            f"{turn_unit}; run with --turn-unit {unit}"
+        )
+    return agent
+
+
+def _text_agent_class() -> type:
+    base = _import("policies.text_policies", "TextAgent", "text agent")
+
+    class SeededTextAgent(base):  # type: ignore[misc, valid-type]
+        """TextAgent that rebuilds its policy from a per-episode seed."""
+
+        def __init__(self, make_policy: Callable[[int], Any], seed: int, **kwargs: Any):
+            self._make_policy = make_policy
+            super().__init__(make_policy(seed), **kwargs)
+
+        def seed(self, seed: int) -> None:
+            self.policy = self._make_policy(seed)
+
+        @property
+        def num_unparsable(self) -> int:
+            return int(self.num_parse_failures)
+
+    return SeededTextAgent
 
 
 @AGENTS.register("random-text")
 def random_text(env: Any, turn_unit: int = 15, seed: int = 0, **kwargs: Any) -> Any:
-    """Random NaVid-dialect text (the lower bound)."""
-    cls = _import("policies.text_policies", "RandomTextPolicy", "random-text")
-    return call_with_accepted(cls, turn_unit=turn_unit, seed=seed, **kwargs)
+    """Random NaVid-dialect text (the lower bound); kwargs go to RandomTextPolicy."""
+    policy = _import("policies.text_policies", "RandomTextPolicy", "random-text")
+
+    def make(s: int) -> Any:
+        return policy(seed=s, turn_unit=turn_unit, **kwargs)
+
+    return _text_agent_class()(make, seed, turn_unit=turn_unit)
 
 
 @AGENTS.register("scripted")
-def scripted(env: Any, turn_unit: int = 15, seed: int = 0, **kwargs: Any) -> Any:
-    """A fixed script of NaVid-dialect strings (``script=[...]``)."""
-    cls = _import("policies.text_policies", "ScriptedTextPolicy", "scripted")
-    return call_with_accepted(cls, turn_unit=turn_unit, seed=seed, **kwargs)
+def scripted(
+    env: Any,
+    turn_unit: int = 15,
+    seed: int = 0,
+    texts: tuple[str, ...] = ("The next action is move forward 75 cm",),
+    then: str = "The next action is stop.",
+) -> Any:
+    """A fixed script of NaVid-dialect answers (``texts=[...]``, then ``then`` forever)."""
+    policy = _import("policies.text_policies", "ScriptedTextPolicy", "scripted")
+
+    def make(s: int) -> Any:
+        return policy(list(texts), then=then)
+
+    return _text_agent_class()(make, seed, turn_unit=turn_unit)
 
 
 def build_agent(

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Any
 
-from evaluation.harness.agents import call_with_accepted
 from evaluation.harness.config import UNWRAPPED, EvalConfig
 from flowdec.decorruptor import DECORRUPTORS, Decorruptor
 from flowdec.errors import ConfigError, RegistryError
@@ -30,6 +30,15 @@ def resolve_path(path: str, what: str) -> Any:
         raise ConfigError(f"cannot import {what} {path!r}: {err}") from err
 
 
+def _takes_named(fn: Any, name: str) -> bool:
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    p = params.get(name)
+    return p is not None and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+
+
 def load_builtin_decorruptors() -> list[str]:
     """Import the modules that register decorruptors; return the registered names."""
     for module in DECORRUPTOR_MODULES:
@@ -47,12 +56,14 @@ def build_decorruptor(name: str, config: EvalConfig) -> Decorruptor:
     """
     if name == UNWRAPPED:
         raise ConfigError("the unwrapped arm has no decorruptor")
-    if ":" not in name:
-        load_builtin_decorruptors()
+    if ":" not in name and name not in DECORRUPTORS:
+        load_builtin_decorruptors()  # imports torch: only when the name is not known yet
     factory = DECORRUPTORS.resolve(name)
-    kwargs = {"device": config.device, **config.decorruptor_kwargs.get(name, {})}
+    kwargs = dict(config.decorruptor_kwargs.get(name, {}))
+    if "device" not in kwargs and _takes_named(factory, "device"):
+        kwargs["device"] = config.device
     try:
-        dec = call_with_accepted(factory, **kwargs)
+        dec = factory(**kwargs)
     except (OSError, FileNotFoundError) as err:
         raise ConfigError(f"decorruptor {name!r} could not be built: {err}") from err
     if not isinstance(dec, Decorruptor):
@@ -101,9 +112,8 @@ def load_run_episodes(config: EvalConfig) -> list[Any]:
 
 
 def wrap_agent(agent: Any, decorruptor: Decorruptor, turn_unit: int) -> Any:
-    """The agent with ``decorruptor`` in its observation path (adapters.navid)."""
-    module = importlib.import_module("adapters.navid")
-    cls = getattr(module, "NaVidAdapter", None) or getattr(module, "NaVidWrapper", None)
-    if cls is None:
-        raise ConfigError("adapters.navid has no NaVidAdapter")
-    return call_with_accepted(cls, agent, decorruptor, turn_unit=turn_unit, strict=False)
+    """The agent with ``decorruptor`` in its observation path (``adapters.navid.NaVidAdapter``,
+    fail-open: a decorruptor error passes the raw frame and is counted)."""
+    from adapters.navid import NaVidAdapter
+
+    return NaVidAdapter(agent, decorruptor, turn_unit=turn_unit, strict=False)

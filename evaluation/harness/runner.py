@@ -147,7 +147,7 @@ def _counter(agent: Any) -> int | None:
     for holder in (agent, getattr(agent, "agent", None), getattr(agent, "inner", None)):
         if holder is None:
             continue
-        for name in ("num_unparsable", "unparsable_count"):
+        for name in ("num_unparsable", "unparsable_count", "num_parse_failures"):
             value = getattr(holder, name, None)
             if isinstance(value, int):
                 return value

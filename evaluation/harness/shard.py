@@ -75,10 +75,6 @@ def run_units(
     position: int = 0,
 ) -> int:
     """Worker entry point: run the given units (by key) and append each record as it finishes."""
-    if int(os.environ.get("FLOWDEC_WORKER_THREADS", "0")) > 0:
-        import torch
-
-        torch.set_num_threads(int(os.environ["FLOWDEC_WORKER_THREADS"]))
     ctx = RunContext(config, run_dir=Path(run_dir)).setup()
     wanted = set(unit_keys)
     units = [u for u in plan_units(config, ctx.episodes) if u.key in wanted]
@@ -150,7 +146,9 @@ def run_eval(
         shards = [s for s in shard_units(todo, workers) if s]
         check_cover(todo, shards)
         cores = os.cpu_count() or 1
-        os.environ["FLOWDEC_WORKER_THREADS"] = str(max(1, cores // len(shards)))
+        # torch (imported in a worker only if a decorruptor needs it) reads OMP_NUM_THREADS
+        saved = os.environ.get("OMP_NUM_THREADS")
+        os.environ["OMP_NUM_THREADS"] = str(max(1, cores // len(shards)))
         try:
             with ProcessPoolExecutor(len(shards), mp_context=get_context("spawn")) as pool:
                 futures = [
@@ -161,5 +159,8 @@ def run_eval(
                 ]
                 ran = sum(f.result() for f in futures)
         finally:
-            os.environ.pop("FLOWDEC_WORKER_THREADS", None)
+            if saved is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
+            else:
+                os.environ["OMP_NUM_THREADS"] = saved
     return RunSummary(run_dir, len(units), skipped, ran, time.perf_counter() - start)

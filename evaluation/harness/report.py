@@ -1,0 +1,614 @@
+"""The run report: Markdown tables in the paper's shapes and PNG figures, in one folder.
+
+Tables: per-corruption SR and SPL of the unwrapped agent (paper table 1); methods x corruptions
+with averages and the recovery ratio (SR_dec - SR_cor) / (SR_clean - SR_cor) (table 2); warp error
+(table 3); latency and peak memory per frame, decorruptor and agent apart, with ratios (table 4);
+the clean-condition cost (table 5); unparsable agent outputs per arm. Figures: corrupted ->
+decorrupted frame strips along one episode, per-corruption SR bars per method, and a top-down
+trajectory plot of wrapped against unwrapped agents on one episode.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evaluation.harness.aggregate import (
+    ArmSummary,
+    Condition,
+    Estimate,
+    aggregate,
+    estimate,
+    recovery_ratio,
+)
+from evaluation.harness.config import CLEAN, UNWRAPPED
+from evaluation.harness.manifest import read_manifest
+from evaluation.harness.results import ResultStore
+
+#: Short column names as in the paper's tables.
+SHORT = {
+    "gaussian_noise": "Gauss.",
+    "shot_noise": "Shot",
+    "impulse_noise": "Impul.",
+    "defocus_blur": "Defoc.",
+    "motion_blur": "Motion",
+    "zoom_blur": "Zoom",
+    "snow": "Snow",
+    "fog": "Fog",
+    "light_out": "Lightout",
+    "pixelate": "Pixel.",
+    "jpeg_compression": "JPEG",
+    "contrast": "Cont.",
+    "brightness": "Bright.",
+    CLEAN: "Clean",
+}
+METHOD_NAMES = {UNWRAPPED: "unwrapped", "identity": "identity (adapter)"}
+#: The method the latency ratios divide by, first one present.
+REFERENCE_METHODS = ("flowdec", "flowdec-c1")
+
+
+def method_label(name: str) -> str:
+    return METHOD_NAMES.get(name, name)
+
+
+def cond_label(corruption: str, severity: int, multi_severity: bool) -> str:
+    base = SHORT.get(corruption, corruption)
+    return f"{base}@{severity}" if multi_severity and corruption != CLEAN else base
+
+
+def fmt_pct(e: Estimate | None, ci: bool = True) -> str:
+    if e is None:
+        return "—"
+    text = f"{100 * e.mean:.1f}"
+    if ci and math.isfinite(e.low) and math.isfinite(e.high):
+        text += f" [{100 * e.low:.0f}–{100 * e.high:.0f}]"
+    return text
+
+
+def fmt_num(x: float | None, digits: int = 3) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def fmt_est(e: Estimate | None, digits: int = 3) -> str:
+    if e is None:
+        return "—"
+    if math.isfinite(e.half_width):
+        return f"{e.mean:.{digits}f} ± {e.half_width:.{digits}f}"
+    return f"{e.mean:.{digits}f}"
+
+
+def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+@dataclass
+class ReportData:
+    """Summaries of one run, organised for the tables."""
+
+    summaries: dict[Condition, ArmSummary]
+    records: list[dict[str, Any]]
+    manifest: dict[str, Any]
+
+    def __post_init__(self) -> None:
+        self.agent = next(iter(self.summaries))[0] if self.summaries else "?"
+        decs = self.manifest.get("config", {}).get("decorruptors") or sorted(
+            {c[1] for c in self.summaries}
+        )
+        self.methods = [d for d in decs if any(c[1] == d for c in self.summaries)]
+        conds = []
+        for c in self.summaries:
+            if (c[2], c[3]) not in conds:
+                conds.append((c[2], c[3]))
+        order = self.manifest.get("config", {}).get("corruptions") or []
+        conds.sort(key=lambda cs: (order.index(cs[0]) if cs[0] in order else 99, cs[1]))
+        self.conditions = conds
+        self.corrupted = [cs for cs in conds if cs[0] != CLEAN]
+        self.multi_severity = len({s for _, s in self.corrupted}) > 1
+        self.baseline = next((m for m in (UNWRAPPED, "identity") if m in self.methods), None)
+
+    def get(self, method: str, corruption: str, severity: int) -> ArmSummary | None:
+        return self.summaries.get((self.agent, method, corruption, severity))
+
+    def label(self, cs: tuple[str, int]) -> str:
+        return cond_label(cs[0], cs[1], self.multi_severity)
+
+    def pooled(self, method: str, metric: str, conds: Sequence[tuple[str, int]]) -> Estimate | None:
+        """The metric over every episode of ``conds`` pooled: with equal episodes per condition
+        this is the paper's average over corruptions, with its interval."""
+        values = []
+        for cs in conds:
+            s = self.get(method, *cs)
+            if s is None:
+                return None
+            values += [r["metrics"][metric] for r in self._records(method, cs)]
+        return estimate(values) if values else None
+
+    def pooled_warp(self, method: str, conds: Sequence[tuple[str, int]]) -> Estimate | None:
+        values = []
+        for cs in conds:
+            values += [
+                r["warp_error"]
+                for r in self._records(method, cs)
+                if r.get("warp_error") is not None
+            ]
+        return estimate(values) if values else None
+
+    def _records(self, method: str, cs: tuple[str, int]) -> list[dict[str, Any]]:
+        return [
+            r
+            for r in self.records
+            if r["decorruptor"] == method and r["corruption"] == cs[0] and r["severity"] == cs[1]
+        ]
+
+
+def load_report_data(run_dir: str | Path) -> ReportData:
+    """Check and aggregate the run folder's results against its manifest."""
+    manifest = read_manifest(run_dir)
+    records = ResultStore(run_dir).records()
+    summaries = aggregate(records, [tuple(k) for k in manifest["units"]])
+    return ReportData(summaries, records, manifest)
+
+
+# ---------------------------------------------------------------------------------------------
+# tables
+
+
+def table_unwrapped(data: ReportData) -> str:
+    """Paper table 1: SR and SPL (%) of the unwrapped agent per condition."""
+    if data.baseline is None:
+        return "_No unwrapped arm in this run._"
+    header = ["Metric", *[data.label(cs) for cs in data.conditions]]
+    rows = []
+    for metric, name in (("success", "SR"), ("spl", "SPL")):
+        cells = []
+        for cs in data.conditions:
+            s = data.get(data.baseline, *cs)
+            cells.append(fmt_pct(s.metrics.get(metric) if s else None))
+        rows.append([name, *cells])
+    return md_table(header, rows)
+
+
+def _clean_sr(data: ReportData) -> float | None:
+    clean = [cs for cs in data.conditions if cs[0] == CLEAN]
+    if data.baseline is None or not clean:
+        return None
+    s = data.get(data.baseline, *clean[0])
+    return s.metrics["success"].mean if s else None
+
+
+def table_methods(data: ReportData) -> str:
+    """Paper table 2: SR and SPL (%) per method and corruption, the average over corruptions and
+    the recovery ratio of the average."""
+    if not data.corrupted:
+        return "_No corrupted condition in this run._"
+    header = ["Method", "Metric", *[data.label(cs) for cs in data.corrupted], "Avg.", "Recovery"]
+    sr_clean = _clean_sr(data)
+    base_avg = data.pooled(data.baseline, "success", data.corrupted) if data.baseline else None
+    rows = []
+    for method in data.methods:
+        for metric, name in (("success", "SR"), ("spl", "SPL")):
+            cells = []
+            for cs in data.corrupted:
+                s = data.get(method, *cs)
+                cells.append(fmt_pct(s.metrics.get(metric) if s else None, ci=False))
+            avg = data.pooled(method, metric, data.corrupted)
+            rec = "—"
+            if metric == "success" and method != data.baseline and avg and base_avg and sr_clean:
+                ratio = recovery_ratio(avg.mean, base_avg.mean, sr_clean)
+                rec = "n/a (no SR lost)" if ratio is None else f"{ratio:.2f}"
+            rows.append(
+                [
+                    method_label(method) if metric == "success" else "",
+                    name,
+                    *cells,
+                    fmt_pct(avg),
+                    rec,
+                ]
+            )
+    return md_table(header, rows)
+
+
+def table_warp(data: ReportData) -> str:
+    """Paper table 3: mean warp error of the frames the agent saw (lower is better)."""
+    header = ["Method", *[data.label(cs) for cs in data.conditions], "Avg. (corrupted)"]
+    rows = []
+    for method in data.methods:
+        cells = []
+        for cs in data.conditions:
+            s = data.get(method, *cs)
+            cells.append(fmt_num(s.warp_error.mean if s and s.warp_error else None))
+        rows.append(
+            [method_label(method), *cells, fmt_est(data.pooled_warp(method, data.corrupted))]
+        )
+    return md_table(header, rows)
+
+
+def _method_latency(data: ReportData, method: str) -> dict[str, float | None]:
+    recs = [r for r in data.records if r["decorruptor"] == method]
+    dec_calls = sum(int(r.get("decorruptor_calls") or 0) for r in recs)
+    agent_calls = sum(int(r.get("agent_calls") or 0) for r in recs)
+    dec_total = sum(float(r.get("decorruptor_ms_total") or 0) for r in recs)
+    agent_total = sum(float(r.get("agent_ms_total") or 0) for r in recs)
+    medians = sorted(
+        r["decorruptor_ms_median"] for r in recs if r.get("decorruptor_ms_median") is not None
+    )
+    dec_peaks = [r["decorruptor_peak_mb"] for r in recs if r.get("decorruptor_peak_mb") is not None]
+    agent_peaks = [r["agent_peak_mb"] for r in recs if r.get("agent_peak_mb") is not None]
+    return {
+        "dec_ms": dec_total / dec_calls if dec_calls else None,
+        "dec_median": medians[len(medians) // 2] if medians else None,
+        "agent_ms": agent_total / agent_calls if agent_calls else None,
+        "dec_peak": max(dec_peaks) if dec_peaks else None,
+        "agent_peak": max(agent_peaks) if agent_peaks else None,
+        "frames": agent_calls,
+    }
+
+
+def table_latency(data: ReportData) -> str:
+    """Paper table 4: per-frame latency (ms) of the decorruptor on top of the agent, with the
+    ratio of each method's decorruptor time to the reference method's, and peak extra memory."""
+    lat = {m: _method_latency(data, m) for m in data.methods}
+    ref = next((m for m in REFERENCE_METHODS if m in lat and lat[m]["dec_ms"]), None)
+    header = [
+        "Method",
+        "Frames",
+        "Agent ms/frame",
+        "Decorruptor ms/frame (mean)",
+        "Decorruptor ms (median)",
+        "Total ms/frame",
+        f"Decorruptor time / {ref}" if ref else "Ratio",
+        "Decorruptor peak MiB",
+        "Agent peak MiB",
+    ]
+    rows = []
+    for m, v in lat.items():
+        total = (v["agent_ms"] or 0) + (v["dec_ms"] or 0) if v["agent_ms"] is not None else None
+        ratio = "—"
+        if ref and v["dec_ms"] is not None and lat[ref]["dec_ms"]:
+            ratio = f"{v['dec_ms'] / lat[ref]['dec_ms']:.2f}x"
+        rows.append(
+            [
+                method_label(m),
+                v["frames"],
+                fmt_num(v["agent_ms"], 1),
+                fmt_num(v["dec_ms"], 1),
+                fmt_num(v["dec_median"], 1),
+                fmt_num(total, 1),
+                ratio,
+                fmt_num(v["dec_peak"], 1),
+                fmt_num(v["agent_peak"], 1),
+            ]
+        )
+    return md_table(header, rows)
+
+
+def table_clean(data: ReportData) -> str:
+    """Paper table 5: SR and SPL (%) on clean frames, and the change against the unwrapped agent."""
+    clean = [cs for cs in data.conditions if cs[0] == CLEAN]
+    if not clean:
+        return "_No clean condition in this run._"
+    base = data.get(data.baseline, *clean[0]) if data.baseline else None
+    header = ["Method", "SR", "SPL", "ΔSR vs unwrapped (points)", "Within unwrapped 95% CI"]
+    rows = []
+    for m in data.methods:
+        s = data.get(m, *clean[0])
+        if s is None:
+            continue
+        sr = s.metrics["success"]
+        delta, inside = "—", "—"
+        if base is not None and m != data.baseline:
+            b = base.metrics["success"]
+            delta = f"{100 * (sr.mean - b.mean):+.1f}"
+            inside = "yes" if b.low <= sr.mean <= b.high else "no"
+        rows.append([method_label(m), fmt_pct(sr), fmt_pct(s.metrics["spl"]), delta, inside])
+    return md_table(header, rows)
+
+
+def table_unparsable(data: ReportData) -> str:
+    """Unparsable agent outputs and decorruptor failures (passed through raw) per arm."""
+    header = [
+        "Method",
+        "Condition",
+        "Episodes",
+        "Agent calls",
+        "Unparsable",
+        "Rate",
+        "Decorruptor failures",
+        "Other metrics (OS / nDTW / NE m)",
+    ]
+    rows = []
+    for m in data.methods:
+        for cs in data.conditions:
+            s = data.get(m, *cs)
+            if s is None:
+                continue
+            other = " / ".join(
+                [
+                    fmt_pct(s.metrics.get("oracle_success"), ci=False),
+                    fmt_pct(s.metrics.get("ndtw"), ci=False),
+                    fmt_num(s.metrics["navigation_error"].mean, 2)
+                    if "navigation_error" in s.metrics
+                    else "—",
+                ]
+            )
+            rows.append(
+                [
+                    method_label(m),
+                    data.label(cs),
+                    s.n,
+                    s.agent_calls,
+                    s.unparsable,
+                    f"{100 * s.unparsable_rate:.1f}%",
+                    s.decorruptor_failures,
+                    other,
+                ]
+            )
+    return md_table(header, rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# figures
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def figure_sr_bars(data: ReportData, path: Path) -> Path:
+    """Grouped bars: SR (%) per condition, one bar per method, 95% CI as error bars."""
+    plt = _plt()
+    conds = data.conditions
+    width = 0.8 / max(1, len(data.methods))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(conds) + 2), 3.6))
+    x = np.arange(len(conds))
+    for i, m in enumerate(data.methods):
+        means, lo, hi = [], [], []
+        for cs in conds:
+            s = data.get(m, *cs)
+            e = s.metrics["success"] if s else None
+            means.append(100 * e.mean if e else np.nan)
+            lo.append(100 * (e.mean - e.low) if e else 0)
+            hi.append(100 * (e.high - e.mean) if e else 0)
+        ax.bar(
+            x + (i - (len(data.methods) - 1) / 2) * width,
+            means,
+            width,
+            yerr=[lo, hi],
+            capsize=2,
+            label=method_label(m),
+        )
+    ax.set_xticks(x, [data.label(cs) for cs in conds], rotation=30, ha="right")
+    ax.set_ylabel("SR (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"Success rate per condition ({data.agent})")
+    ax.legend(fontsize=8, ncol=min(4, len(data.methods)))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _strip_records(data: ReportData, corruption: str, severity: int) -> list[dict[str, Any]]:
+    out = []
+    for m in data.methods:
+        recs = [r for r in data._records(m, (corruption, severity)) if r.get("frames_file")]
+        recs.sort(key=lambda r: (r["seed"], r["episode_index"]))
+        if recs:
+            out.append(recs[0])
+    return out
+
+
+def figure_strip(data: ReportData, run_dir: Path, cs: tuple[str, int], path: Path) -> Path | None:
+    """Rows: the clean frame, then per method the corrupted frame it got and the decorrupted
+    frame the agent saw, at evenly spaced steps of the saved episode."""
+    recs = _strip_records(data, *cs)
+    if not recs:
+        return None
+    plt = _plt()
+    rows: list[tuple[str, np.ndarray]] = []
+    for r in recs:
+        with np.load(run_dir / r["frames_file"]) as z:
+            frames = {k: z[k] for k in ("clean", "corrupted", "seen", "steps")}
+        label = method_label(r["decorruptor"])
+        if not rows:
+            rows.append((f"clean ({label} path)", frames["clean"]))
+        if r["decorruptor"] == UNWRAPPED:
+            rows.append((f"{data.label(cs)} -> {label}", frames["corrupted"]))
+        else:
+            rows.append((f"{data.label(cs)} ({label} path)", frames["corrupted"]))
+            rows.append((f"-> {label}", frames["seen"]))
+    cols = max(len(f) for _, f in rows)
+    fig, axes = plt.subplots(
+        len(rows), cols, figsize=(1.3 * cols + 1.6, 1.3 * len(rows) + 0.3), squeeze=False
+    )
+    for i, (label, frames) in enumerate(rows):
+        for j in range(cols):
+            ax = axes[i][j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j < len(frames):
+                ax.imshow(frames[j])
+            else:
+                ax.axis("off")
+        axes[i][0].set_ylabel(label, fontsize=7, rotation=0, ha="right", va="center")
+    fig.suptitle(
+        f"Frames along episode {recs[0]['episode_id']} ({recs[0]['scene_id']})", fontsize=9
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def figure_trajectories(data: ReportData, cs: tuple[str, int], path: Path) -> Path | None:
+    """Top-down (x, z) paths on one episode: reference, unwrapped and each wrapped agent."""
+    recs = []
+    first = None
+    for m in data.methods:
+        rs = sorted(data._records(m, cs), key=lambda r: (r["seed"], r["episode_index"]))
+        if first is None and rs:
+            first = (rs[0]["scene_id"], rs[0]["episode_id"], rs[0]["seed"])
+        rs = [r for r in rs if first and (r["scene_id"], r["episode_id"], r["seed"]) == first]
+        recs += rs[:1]
+    if not recs:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.8, 4.4))
+    ref = np.asarray(recs[0]["reference_path"], dtype=float)
+    if len(ref):
+        ax.plot(ref[:, 0], ref[:, 2], "k--", lw=2, label="reference")
+        ax.plot(ref[-1, 0], ref[-1, 2], "k*", ms=14, label="goal")
+    for r in recs:
+        p = np.asarray(r["path"], dtype=float)
+        ok = "success" if r["metrics"].get("success") else "fail"
+        ax.plot(p[:, 0], p[:, 2], lw=1.5, label=f"{method_label(r['decorruptor'])} ({ok})")
+    ax.plot(ref[0, 0], ref[0, 2], "ko", ms=6)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_title(f"{data.label(cs)}: episode {recs[0]['episode_id']}", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path:
+    """Write ``report.md``, ``summary.json`` and ``figures/*.png`` for the run in ``run_dir``.
+
+    Returns the path of ``report.md``. Raises ResultsError if the results are incomplete,
+    duplicated or not finite (see :mod:`evaluation.harness.aggregate`).
+    """
+    run_dir = Path(run_dir)
+    out_dir = Path(out_dir) if out_dir is not None else run_dir / "report"
+    figures = out_dir / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    data = load_report_data(run_dir)
+    cfg = data.manifest.get("config", {})
+
+    figs: list[tuple[str, Path]] = []
+    figs.append(("Success rate per condition", figure_sr_bars(data, figures / "sr_bars.png")))
+    strip_conds = data.corrupted or data.conditions
+    for cs in strip_conds:
+        name = f"strip_{cs[0]}_{cs[1]}.png"
+        p = figure_strip(data, run_dir, cs, figures / name)
+        if p:
+            figs.append((f"Frames, {data.label(cs)}", p))
+    traj_cs = (
+        data.corrupted[0] if data.corrupted else (data.conditions[0] if data.conditions else None)
+    )
+    if traj_cs:
+        p = figure_trajectories(data, traj_cs, figures / "trajectories.png")
+        if p:
+            figs.append(("Top-down trajectories, wrapped vs unwrapped", p))
+
+    code = data.manifest.get("code", {})
+    n_eps = {
+        data.label(cs): (
+            data.get(data.methods[0], *cs).n
+            if data.methods and data.get(data.methods[0], *cs)
+            else 0
+        )
+        for cs in data.conditions
+    }
+    lines = [
+        f"# FlowDec benchmark report: {data.agent}",
+        "",
+        f"- Run folder: `{run_dir}`; code {code.get('commit') or 'unknown'}"
+        + (" (uncommitted changes)" if code.get("dirty") else ""),
+        f"- Agent `{data.agent}`; methods: {', '.join(method_label(m) for m in data.methods)}",
+        f"- Split `{cfg.get('split')}`, frame size {cfg.get('frame_size')}, turn unit "
+        f"{cfg.get('turn_unit')} deg, seeds {cfg.get('seeds')}"
+        + (
+            f", time-varying: switch to {cfg.get('time_varying_to')} at step "
+            f"{cfg.get('switch_step')}"
+            if cfg.get("time_varying")
+            else ""
+        ),
+        f"- Episodes per condition (every method sees the same ones): {n_eps}",
+        "- Intervals are 95%: Wilson for SR / oracle success, Student t otherwise. "
+        "Avg. pools every corrupted episode (equal episodes per corruption: the mean of the "
+        "columns). Recovery = (SR_dec - SR_cor) / (SR_clean - SR_cor) on the averages, "
+        "SR_clean being the unwrapped agent's.",
+        "",
+        "## 1. Unwrapped agent under each corruption (SR, SPL in %)",
+        "",
+        table_unwrapped(data),
+        "",
+        "## 2. Methods x corruptions (SR, SPL in %)",
+        "",
+        table_methods(data),
+        "",
+        "## 3. Warp error of the frames the agent saw (lower is better)",
+        "",
+        table_warp(data),
+        "",
+        "## 4. Latency and peak memory per frame",
+        "",
+        table_latency(data),
+        "",
+        "Peak memory is the extra resident memory during a call "
+        f"(probe: {sorted({r.get('memory_probe') for r in data.records})}).",
+        "",
+        "## 5. Clean-condition cost",
+        "",
+        table_clean(data),
+        "",
+        "## 6. Unparsable agent outputs and other metrics per arm",
+        "",
+        table_unparsable(data),
+        "",
+        "## Figures",
+        "",
+    ]
+    for title, p in figs:
+        lines += [f"### {title}", "", f"![{title}]({p.relative_to(out_dir)})", ""]
+    report = out_dir / "report.md"
+    report.write_text("\n".join(lines))
+    summary = {
+        "|".join(map(str, cond)): {
+            "n": s.n,
+            "metrics": {k: vars(v) for k, v in s.metrics.items()},
+            "warp_error": vars(s.warp_error) if s.warp_error else None,
+            "unparsable": s.unparsable,
+            "agent_calls": s.agent_calls,
+            "decorruptor_ms_per_frame": s.decorruptor_ms_per_frame,
+            "agent_ms_per_frame": s.agent_ms_per_frame,
+            "decorruptor_peak_mb": s.decorruptor_peak_mb,
+            "agent_peak_mb": s.agent_peak_mb,
+        }
+        for cond, s in data.summaries.items()
+    }
+    (out_dir / "summary.json").write_text(
+        json.dumps(summary, indent=1, sort_keys=True, default=_json_default) + "\n"
+    )
+    return report
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return str(x)
+
+
+def headline_table(run_dir: str | Path) -> str:
+    """The short table the CLI and demo print: SR (%) per method and condition, and recovery."""
+    data = load_report_data(run_dir)
+    return table_methods(data) if data.corrupted else table_unwrapped(data)

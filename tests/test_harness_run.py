@@ -1,0 +1,186 @@
+"""End-to-end harness runs on the fake env: resume, workers, identity == unwrapped, counting."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from evaluation.harness.aggregate import load_run
+from evaluation.harness.config import EvalConfig
+from evaluation.harness.manifest import read_manifest
+from evaluation.harness.results import ResultStore
+from evaluation.harness.shard import check_cover, run_eval, shard_units
+from evaluation.harness.units import plan_units
+from flowdec.decorruptor import DECORRUPTORS
+from flowdec.errors import ConfigError
+
+TIMING = ("_ms_total", "_ms_median", "_peak_mb")
+
+
+def fake_config(**changes) -> EvalConfig:
+    base = dict(
+        agent="test_harness_fakes:fake_agent",
+        decorruptors=("none", "identity", "test_harness_fakes:Darken"),
+        corruptions=("clean", "gaussian_noise", "fog"),
+        severities=(3,),
+        num_episodes=3,
+        clean_num_episodes=4,
+        episode_source="test_harness_fakes:fake_episodes",
+        env="test_harness_fakes:FakeEnv",
+        frame_size=16,
+        warp_error=False,
+    )
+    base.update(changes)
+    return EvalConfig(**base)
+
+
+def comparable(records: list[dict]) -> dict:
+    """Records by key without timing, memory and file fields (they differ run to run)."""
+    out = {}
+    for r in records:
+        r = {k: v for k, v in r.items() if not k.endswith(TIMING)}
+        r.pop("memory_probe", None)
+        r.pop("frames_file", None)
+        out[(r["arm"], r["scene_id"], r["episode_id"])] = r
+    return out
+
+
+def totals(run_dir) -> dict:
+    return {
+        cond: {k: e.mean for k, e in s.metrics.items()} | {"unparsable": s.unparsable}
+        for cond, s in load_run(run_dir).items()
+    }
+
+
+def test_resume_skips_finished_episodes_and_matches_an_uninterrupted_run(tmp_path):
+    cfg = fake_config()
+    full = run_eval(cfg, tmp_path / "full", progress=False)
+    assert full.planned == 3 * (4 + 3 + 3) and full.ran == full.planned
+
+    part = tmp_path / "part"
+    first = run_eval(cfg, part, limit=7, progress=False)
+    assert first.ran == 7
+    done = ResultStore(part).finished_keys()
+    assert len(done) == 7
+    second = run_eval(cfg, part, progress=False)
+    assert second.skipped == 7 and second.ran == full.planned - 7
+    third = run_eval(cfg, part, progress=False)
+    assert third.ran == 0 and third.skipped == full.planned
+
+    assert comparable(ResultStore(part).records()) == comparable(
+        ResultStore(tmp_path / "full").records()
+    )
+    assert totals(part) == totals(tmp_path / "full")
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    run_eval(fake_config(), tmp_path, limit=2, progress=False)
+    with pytest.raises(ConfigError, match="different config"):
+        run_eval(fake_config(num_episodes=2), tmp_path, progress=False)
+
+
+def test_two_workers_give_the_same_results_as_one(tmp_path):
+    cfg = fake_config(decorruptors=("none", "test_harness_fakes:Darken"))
+    run_eval(cfg, tmp_path / "one", workers=1, progress=False)
+    two = run_eval(cfg, tmp_path / "two", workers=2, progress=False)
+    assert two.ran == two.planned
+    parts = ResultStore(tmp_path / "two").files()
+    assert len(parts) == 2
+    assert comparable(ResultStore(tmp_path / "two").records()) == comparable(
+        ResultStore(tmp_path / "one").records()
+    )
+
+
+def test_shards_cover_every_unit_exactly_once():
+    from test_harness_fakes import fake_episodes
+
+    units = plan_units(fake_config(), fake_episodes("val_unseen", 4))
+    for n in (1, 2, 3, 7, len(units) + 3):
+        shards = shard_units(units, n)
+        check_cover(units, shards)
+        assert sorted(len(s) for s in shards)[-1] - sorted(len(s) for s in shards)[0] <= 1
+    with pytest.raises(ConfigError, match="exactly once"):
+        check_cover(units, [units[:-1]])
+    with pytest.raises(ConfigError, match="exactly once"):
+        check_cover(units, [units, units[:1]])
+
+
+def test_identity_through_the_adapter_equals_the_plain_agent(tmp_path):
+    cfg = fake_config()
+    run_eval(cfg, tmp_path, progress=False)
+    records = comparable(ResultStore(tmp_path).records())
+    by_arm: dict[str, dict] = {}
+    for (_arm, scene, ep), r in records.items():
+        by_arm.setdefault(r["decorruptor"] + "|" + r["corruption"], {})[(scene, ep)] = r
+    ignore = ("arm", "decorruptor", "decorruptor_calls", "decorruptor_failures")
+    darken_differs = False
+    for corruption in cfg.corruptions:
+        plain = by_arm[f"none|{corruption}"]
+        ident = by_arm[f"identity|{corruption}"]
+        dark = by_arm[f"test_harness_fakes:Darken|{corruption}"]
+        assert plain.keys() == ident.keys() == dark.keys()
+        for key in plain:
+            a = {k: v for k, v in plain[key].items() if k not in ignore}
+            b = {k: v for k, v in ident[key].items() if k not in ignore}
+            assert a == b
+            assert ident[key]["decorruptor_calls"] == ident[key]["frames"]
+            darken_differs |= dark[key]["actions"] != plain[key]["actions"]
+    assert darken_differs, "a decorruptor that changes frames must change what the agent does"
+
+
+def test_records_hold_seeds_metrics_counts_and_latency(tmp_path):
+    cfg = fake_config(decorruptors=("none", "identity"), save_frames=("100",))
+    run_eval(cfg, tmp_path, progress=False)
+    records = ResultStore(tmp_path).records()
+    manifest = read_manifest(tmp_path)
+    assert manifest["seeds"] == [0] and len(manifest["episodes"]) == 4
+    assert manifest["config"] == json.loads(json.dumps(cfg.to_dict()))
+    assert len(manifest["units"]) == len(records)
+    seeds = {}
+    for r in records:
+        assert set(r["metrics"]) >= {"success", "spl", "navigation_error", "ndtw"}
+        assert r["agent_calls"] == r["frames"] == len(r["actions"]) == len(r["path"]) - 1
+        if r["corruption"] == "clean":
+            assert r["corruption_seed"] is None
+        else:
+            seeds.setdefault((r["corruption"], r["episode_id"]), set()).add(r["corruption_seed"])
+        if r["decorruptor"] == "identity":
+            assert r["decorruptor_calls"] == r["frames"] and r["decorruptor_ms_total"] >= 0
+        else:
+            assert r["decorruptor_calls"] == 0
+    # the same corruption draw for every arm of an episode, different across episodes
+    assert all(len(s) == 1 for s in seeds.values())
+    assert len({next(iter(s)) for s in seeds.values()}) == len(seeds)
+    # the fake agent flags some outputs as unparsable; the harness counts them
+    assert sum(r["unparsable"] for r in records) > 0
+    saved = [r for r in records if r.get("frames_file")]
+    assert {r["episode_id"] for r in saved} == {"100"}
+    with np.load(tmp_path / saved[0]["frames_file"]) as z:
+        assert z["seen"].shape[1:] == (16, 16, 3) and z["seen"].shape == z["corrupted"].shape
+
+
+def test_unknown_agent_and_decorruptor_names_are_clear_errors(tmp_path):
+    from flowdec.errors import RegistryError
+
+    with pytest.raises(RegistryError, match="known"):
+        run_eval(fake_config(agent="no-such-agent"), tmp_path / "a", progress=False)
+    with pytest.raises(RegistryError, match="known"):
+        run_eval(fake_config(decorruptors=("none", "no-such")), tmp_path / "b", progress=False)
+    assert "identity" in DECORRUPTORS
+
+
+def test_ray_without_ray_gives_an_install_hint(tmp_path, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_ray(name, *args, **kwargs):
+        if name == "ray":
+            raise ImportError("No module named 'ray'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    with pytest.raises(ConfigError, match=r"pip install 'flowdec\[ray\]'"):
+        run_eval(fake_config(), tmp_path, use_ray=True, progress=False)
