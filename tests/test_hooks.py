@@ -268,3 +268,12 @@ def test_unknown_flowdec_hook_is_a_validation_error():
 
     with pytest.raises(pluggy.PluginValidationError):
         private.register(WrongArgs())
+
+
+def test_custom_rgb_key_is_seen_as_rgb_by_hooks(pm):
+    decorruptor = RecordingDecorruptor(delta=1)
+    flowdec.install(decorruptor)
+    out = flowdec.observe({"camera": frame(1), "depth": 0}, None, rgb_key="camera")
+    assert set(out) == {"camera", "depth"} and np.all(out["camera"] == 2)
+    with pytest.raises(FrameError, match="both"):
+        flowdec.observe({"camera": frame(1), "rgb": frame(1)}, None, rgb_key="camera")
