@@ -6,9 +6,10 @@ agent returned on the previous call (the one habitat executed between the two fr
 
 Rules:
 
-- Episodes: the first ``act`` after construction or after ``reset()`` starts an episode (action
-  None); ``reset()`` ends the running one. A change of ``episode_id`` (NaVid adapter) without a
-  ``reset()`` also starts a new episode.
+- Episodes: the first ``act`` after construction, after ``reset()`` or after the agent returned
+  STOP starts an episode (action None); returning STOP or ``reset()`` ends the running one
+  (``flowdec_episode_end``). A change of ``episode_id`` (NaVid adapter) without a ``reset()``
+  also starts a new episode.
 - Unrecognised agent output (not a habitat action 0-3 or name): the next frame gets
   ``action=None`` mid-episode (no temporal context) and ``num_unknown_actions`` counts it;
   ``strict=True`` raises :class:`flowdec.ActionParseError` instead. The output itself is returned
@@ -100,6 +101,9 @@ class HabitatAgentAdapter(DecorruptingAdapter):
                 raise ActionParseError(repr(result), "not a habitat action (0-3 or its name)")
         self.executed.append(action)
         self._last_action = action
+        if action is AtomicAction.STOP:  # VLN-CE ends the episode at STOP
+            self._finish_episode()
+            self._start_pending = True
 
     def act(self, observations: Mapping[str, Any]) -> Any:
         """Clean ``observations[rgb_key]`` (in a copy), then call the agent's ``act``."""
