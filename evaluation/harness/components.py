@@ -105,7 +105,7 @@ def load_run_episodes(config: EvalConfig) -> list[Any]:
         episodes = list(load(config.episodes_file))
         return episodes[:wanted] if wanted is not None else episodes
     source = resolve_path(config.episode_source, "episode_source")
-    episodes = list(source(config.split, wanted))
+    episodes = list(source(config.split, None))
     if not episodes:
         raise ConfigError(f"no episodes from {config.episode_source} for split {config.split!r}")
     return episodes[:wanted] if wanted is not None else episodes

@@ -73,9 +73,14 @@ def run_units(
     part: str,
     progress: bool = True,
     position: int = 0,
+    context: RunContext | None = None,
 ) -> int:
-    """Worker entry point: run the given units (by key) and append each record as it finishes."""
-    ctx = RunContext(config, run_dir=Path(run_dir)).setup()
+    """Worker entry point: run the given units (by key) and append each record as it finishes.
+
+    ``context`` reuses an in-process env, agent and decorruptors (one worker only)."""
+    ctx = context or RunContext(config)
+    ctx.run_dir = Path(run_dir)
+    ctx.setup()
     wanted = set(unit_keys)
     units = [u for u in plan_units(config, ctx.episodes) if u.key in wanted]
     store = ResultStore(run_dir)
@@ -87,7 +92,8 @@ def run_units(
             record = run_unit(unit, ctx, save_frames=unit.episode_id in keep_frames)
             store.append(record, part=part)
     finally:
-        ctx.close()
+        if context is None:
+            ctx.close()
     return len(units)
 
 
@@ -114,6 +120,7 @@ def run_eval(
     use_ray: bool = False,
     limit: int | None = None,
     progress: bool = True,
+    context: RunContext | None = None,
 ) -> RunSummary:
     """Run (or resume) the evaluation ``config`` into ``run_dir``.
 
@@ -124,10 +131,11 @@ def run_eval(
         use_ray: fan the shards out over a Ray cluster (``pip install 'flowdec[ray]'``).
         limit: run at most this many of the remaining units (then stop; a later call resumes).
         progress: show tqdm progress bars.
+        context: an in-process RunContext to reuse (its models stay loaded) when one worker runs.
     """
     run_dir = Path(run_dir)
     start = time.perf_counter()
-    episodes = load_run_episodes(config)
+    episodes = context.setup().episodes if context is not None else load_run_episodes(config)
     units = plan_units(config, episodes)
     write_or_check_manifest(run_dir, build_manifest(config, episodes, units))
     finished = ResultStore(run_dir).finished_keys()
@@ -141,7 +149,8 @@ def run_eval(
     elif use_ray:
         ran = _run_ray(config, run_dir, shard_units(todo, max(1, workers)), tag)
     elif workers <= 1:
-        ran = run_units(config, run_dir, [u.key for u in todo], f"{tag}-0", progress)
+        keys = [u.key for u in todo]
+        ran = run_units(config, run_dir, keys, f"{tag}-0", progress, context=context)
     else:
         shards = [s for s in shard_units(todo, workers) if s]
         check_cover(todo, shards)

@@ -1,0 +1,127 @@
+"""A time estimate before a long run: a few timed calls of each piece, times the planned steps."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from evaluation.harness.config import CLEAN, UNWRAPPED, EvalConfig
+from evaluation.harness.runner import RunContext, corruption_schedule
+from evaluation.harness.units import Unit
+
+#: Extra steps on top of the reference path's forward steps (turns, detours, STOP).
+TURN_OVERHEAD = 1.4
+
+
+@dataclass(frozen=True)
+class TimeEstimate:
+    """Seconds per step of each piece and the whole run's expected and worst-case seconds."""
+
+    units: int
+    steps_per_episode: float
+    max_steps: int | None
+    env_s: float
+    agent_s: float
+    corrupt_s: float
+    decorruptor_s: dict[str, float]
+    expected_s: float
+    worst_s: float | None
+    workers: int
+
+    def describe(self) -> str:
+        dec = ", ".join(f"{k} {1000 * v:.1f}" for k, v in self.decorruptor_s.items()) or "none"
+        worst = (
+            f", at most {fmt_duration(self.worst_s)} if every episode hits the step cap"
+            if (self.worst_s is not None)
+            else ""
+        )
+        return (
+            f"{self.units} episodes to run, ~{self.steps_per_episode:.0f} steps each; per step: "
+            f"env {1000 * self.env_s:.1f} ms, agent {1000 * self.agent_s:.1f} ms, corruption "
+            f"{1000 * self.corrupt_s:.1f} ms, decorruptor ms: {dec}. Estimated "
+            f"{fmt_duration(self.expected_s)} on {self.workers} worker(s){worst}."
+        )
+
+
+def fmt_duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _timed(fn: Any, repeats: int) -> float:
+    fn()  # warm-up (first calls of torch models are slow)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - start) / repeats
+
+
+def _path_length(points: Any) -> float:
+    p = np.asarray(points, dtype=np.float64)
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def estimate_run(
+    config: EvalConfig, units: list[Unit], ctx: RunContext, workers: int = 1, repeats: int = 3
+) -> TimeEstimate:
+    """Time ``repeats`` calls of the env, the agent, the corruption and each decorruptor on the
+    first episode, and scale by the planned units' expected steps."""
+    ctx.setup()
+    env, episodes = ctx.env, ctx.episodes
+    lengths = [_path_length(e.reference_path) for e in episodes] or [0.0]
+    steps = TURN_OVERHEAD * (float(np.mean(lengths)) / 0.25) + 1
+    cap = config.max_steps or getattr(env, "max_steps", None)
+    if isinstance(cap, int):
+        steps = min(steps, cap)
+    obs = env.reset(episodes[0])
+    frame = obs["rgb"]
+    from flowdec.actions import AtomicAction
+
+    def env_step() -> None:
+        env.step(AtomicAction.turn("left", config.turn_unit))
+
+    env_s = _timed(env_step, repeats)
+    agent = ctx.get_agent()
+    agent.reset()
+    agent_obs = {"rgb": frame, "instruction": dict(obs["instruction"])}
+    agent_s = _timed(lambda: agent.act(agent_obs, {}, str(episodes[0].episode_id)), repeats)
+    corrupted = [u for u in units if u.arm.corruption != CLEAN]
+    corrupt_s = 0.0
+    if corrupted:
+        schedule = corruption_schedule(config, corrupted[0])
+        corrupt_s = _timed(lambda: schedule(frame, 0), repeats)
+    dec_s: dict[str, float] = {}
+    for name in config.decorruptors:
+        if name == UNWRAPPED:
+            continue
+        dec = ctx.get_decorruptor(name)
+        dec.reset()
+        dec_s[name] = _timed(lambda d=dec: d.decorrupt(frame, None), repeats)
+    per_unit = []
+    for u in units:
+        per_step = env_s + agent_s + dec_s.get(u.arm.decorruptor, 0.0)
+        per_step += corrupt_s if u.arm.corruption != CLEAN else 0.0
+        per_unit.append(per_step)
+    total = float(sum(per_unit))
+    workers = max(1, workers)
+    expected = steps * total / workers
+    worst = cap * total / workers if isinstance(cap, int) else None
+    return TimeEstimate(
+        units=len(units),
+        steps_per_episode=steps,
+        max_steps=cap if isinstance(cap, int) else None,
+        env_s=env_s,
+        agent_s=agent_s,
+        corrupt_s=corrupt_s,
+        decorruptor_s=dec_s,
+        expected_s=expected if math.isfinite(expected) else 0.0,
+        worst_s=worst,
+        workers=workers,
+    )
