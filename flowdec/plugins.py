@@ -242,7 +242,9 @@ def transform_observation(
         if "rgb" in observation:
             raise FrameError(f"observation has both {rgb_key!r} and 'rgb' keys")
         if rgb_key not in observation:
-            raise FrameError(f"observation has no {rgb_key!r} key; keys: {sorted(observation)}")
+            raise FrameError(
+                f"observation has no {rgb_key!r} key; keys: {sorted(map(str, observation))}"
+            )
         inner = {("rgb" if k == rgb_key else k): v for k, v in observation.items()}
         out = transform_observation(inner, action, plugin_manager=plugin_manager)
         return {(rgb_key if k == "rgb" else k): v for k, v in out.items()}
