@@ -1,0 +1,603 @@
+"""FlowDec: the temporal conditional flow decorruptor (paper section 3.3, algorithm 2).
+
+The only module that knows the codec, the solver, the velocity network and the action centroids
+together. Per frame (and per stream, in :meth:`FlowDec.decorrupt_batch`):
+
+1. encode the corrupted frame, ``z_cor = E(x_cor)``;
+2. start point ``z0' = t_theta z0 + (1 - t_theta) z_cor`` (eq. 14), z0 drawn from the FlowDec's
+   seeded ``torch.Generator``; Euler over the whole of [0, 1] with ``steps`` steps;
+3. ``z_dec`` from condition c1 = [z_cor, 0, id 0]. First frame of an episode: output it;
+4. otherwise ``w = distance_a(z_prev_dec - z_dec)`` (eq. 12). ``w <= w_theta``: output z_dec;
+5. else ``z~`` from condition c3 = [z_cor, z_prev_cor - z_prev_dec, a] (eq. 10's c3 at inference:
+   the previous corrupted latent minus the previous decorrupted output), from the same start
+   point, and ``w~ = distance_a(z_prev_dec - z~)``. If ``w~ < w`` output the eq. 13 fusion
+   ``(w~/(w~+w)) z_dec + (w/(w~+w)) z~`` (weights sum to 1, the closer candidate weighs more),
+   else z_dec;
+6. decode. The episode state keeps ``z_prev_cor`` and ``z_prev_dec`` = the latent that was output
+   (after fusion), cleared by :meth:`FlowDec.reset`.
+
+An action without centroid data (e.g. STOP, rarely seen in training pairs) cannot be checked: the
+frame gets z_dec and its stats say why. Each call records a :class:`FrameStats`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import deque
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowdec.actions import AtomicAction, embedding_id
+from flowdec.centroids import ActionCentroids
+from flowdec.decorruptor import DECORRUPTORS, Decorruptor, check_action, check_frame
+from flowdec.errors import CheckpointError, ConfigError, FlowDecError, FrameError
+from flowdec.solver import EulerSolver, start_point
+
+#: the shipped default model folder
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "pretrained" / "flowdec-miniworld-128"
+MODEL_FORMAT = "flowdec"
+CONFIG_FILE = "flowdec_config.json"
+VELOCITY_FILE = "velocity.safetensors"
+CODEC_SUBDIR = "codec"
+
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+_SINGLE_STREAM = "__single__"
+
+#: (z_t, t, z_cur, diff, action_ids) -> velocity; a VelocityNet or any stand-in with that call.
+VelocityModel = Callable[..., torch.Tensor]
+
+
+@dataclass(frozen=True)
+class FlowDecConfig:
+    """Inference settings (paper defaults).
+
+    Attributes:
+        t_theta: eq. 14's noise share of the start point.
+        steps: Euler steps over [0, 1] (20 default; 5 and 10 are the faster settings).
+        w_theta: eq. 12 distance at or below which the c1 output is kept.
+        seed: seed of the FlowDec's noise generator.
+        temporal_filter: False runs c1 only (no centroid check, no c3): "flowdec-c1".
+        device: "cpu", "cuda", "cuda:1", ...
+        dtype: "float32" (default), "bfloat16" or "float16" (for GPUs).
+        history_size: how many :class:`FrameStats` records :attr:`FlowDec.history` keeps.
+    """
+
+    t_theta: float = 0.95
+    steps: int = 20
+    w_theta: float = 0.25
+    seed: int = 0
+    temporal_filter: bool = True
+    device: str = "cpu"
+    dtype: str = "float32"
+    history_size: int = 10000
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.t_theta <= 1.0:
+            raise ConfigError(f"t_theta must lie in [0, 1], got {self.t_theta}")
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise ConfigError(f"steps must be a positive integer, got {self.steps!r}")
+        if not self.w_theta >= 0:
+            raise ConfigError(f"w_theta must be >= 0, got {self.w_theta}")
+        if self.dtype not in _DTYPES:
+            raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        if self.history_size < 0:
+            raise ConfigError(f"history_size must be >= 0, got {self.history_size}")
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as err:
+            raise ConfigError(f"bad device {self.device!r}: {err}") from None
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return _DTYPES[self.dtype]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FlowDecConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown FlowDecConfig fields {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class StageTimes:
+    """Milliseconds per stage of one call (a batched call's times are for the whole batch)."""
+
+    encode: float = 0.0
+    c1: float = 0.0
+    filter: float = 0.0
+    c3: float = 0.0
+    decode: float = 0.0
+
+    @property
+    def total(self) -> float:
+        return self.encode + self.c1 + self.filter + self.c3 + self.decode
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    """What FlowDec did with one frame of one stream.
+
+    Attributes:
+        stream: stream id (``"__single__"`` for :meth:`FlowDec.decorrupt`).
+        index: frame index within the stream's episode (0 = first frame).
+        action: name of the atomic action that led to the frame, or None.
+        first_frame: no previous frame: the c1 output was used as is.
+        w: eq. 12 distance of the c1 output, None when not computed.
+        w_tilde: eq. 12 distance of the c3 output, None when c3 did not run.
+        c3_ran: whether the c3 pass ran.
+        fused: whether the eq. 13 fusion was output.
+        weight_c1, weight_c3: the fusion weights (sum to 1), None when not fused.
+        evaluations: velocity-network evaluations used for this frame.
+        batch_size: streams processed together in the call.
+        ms: stage timings of the call.
+        note: why a check was skipped ("" when nothing was).
+    """
+
+    stream: Hashable
+    index: int
+    action: str | None
+    first_frame: bool
+    w: float | None
+    w_tilde: float | None
+    c3_ran: bool
+    fused: bool
+    weight_c1: float | None
+    weight_c3: float | None
+    evaluations: int
+    batch_size: int
+    ms: StageTimes
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class StreamState:
+    """Episode state of one stream: previous corrupted and output latents (C, h, w)."""
+
+    z_prev_cor: torch.Tensor
+    z_prev_dec: torch.Tensor
+    index: int
+
+
+@dataclass(frozen=True)
+class LatentResult:
+    """Latent-space result of one batched step (latents (B, C, h, w))."""
+
+    z_out: torch.Tensor
+    z_c1: torch.Tensor
+    stats: tuple[FrameStats, ...]
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Result of :meth:`FlowDec.restore_batch`: frames (B, H, W, 3) uint8, latents, stats."""
+
+    frames: np.ndarray
+    latents: torch.Tensor
+    stats: tuple[FrameStats, ...]
+
+
+def generate_latents(
+    velocity_model: VelocityModel,
+    z_cor: torch.Tensor,
+    diff: torch.Tensor | None,
+    action_ids: torch.Tensor,
+    noise: torch.Tensor,
+    t_theta: float = 0.95,
+    steps: int = 20,
+) -> torch.Tensor:
+    """Decorrupt latents ``z_cor`` (B, C, h, w) under one condition: eq. 14 start, Euler [0, 1].
+
+    ``diff`` None is condition c1 (zeros); ``action_ids`` (B,) long.
+    """
+    x0 = start_point(z_cor, noise.to(z_cor.dtype), t_theta)
+
+    def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return velocity_model(x, t, z_cor, diff, action_ids)
+
+    return EulerSolver(steps=steps).sample(x0, velocity)
+
+
+class FlowDec(Decorruptor):
+    """The FlowDec decorruptor (see the module docstring for the algorithm).
+
+    Args:
+        codec: a :class:`flowdec.codec.LatentCodec` (``encode``/``decode`` in [-1, 1]).
+        net: the velocity network (:class:`flowdec.velocity.VelocityNet`, or any callable
+            ``(z_t, t, z_cur, diff, action_ids) -> velocity``, e.g. a stub in tests).
+        centroids: the action centroids (needed unless ``config.temporal_filter`` is False).
+        config: inference settings.
+    """
+
+    name = "flowdec"
+
+    def __init__(
+        self,
+        codec,
+        net: VelocityModel,
+        centroids: ActionCentroids | None,
+        config: FlowDecConfig | None = None,
+    ) -> None:
+        self.config = config or FlowDecConfig()
+        if self.config.temporal_filter and centroids is None:
+            raise ConfigError(
+                "the temporal filter needs action centroids (or temporal_filter=False)"
+            )
+        if not self.config.temporal_filter:
+            self.name = "flowdec-c1"
+        device = torch.device(self.config.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError(f"device {self.config.device!r} asked for but CUDA is not available")
+        self.device = device
+        self.dtype = self.config.torch_dtype
+        self.codec = codec.to(device=device, dtype=self.dtype).eval()
+        if isinstance(net, torch.nn.Module):
+            net = net.to(device=device, dtype=self.dtype).eval()
+        self.net = net
+        self.centroids = centroids
+        self.generator = torch.Generator().manual_seed(self.config.seed)
+        self._states: dict[Hashable, StreamState] = {}
+        self.history: deque[FrameStats] = deque(maxlen=self.config.history_size)
+        self.last_stats: FrameStats | None = None
+        self.last_batch_stats: tuple[FrameStats, ...] = ()
+        self._check_shapes()
+
+    def _check_shapes(self) -> None:
+        net_cfg = getattr(self.net, "config", None)
+        c = getattr(net_cfg, "latent_channels", None)
+        if c is not None and c != self.codec.latent_channels:
+            raise ConfigError(
+                f"velocity net expects {c} latent channels, the codec gives "
+                f"{self.codec.latent_channels}"
+            )
+        if self.centroids is not None and self.centroids.shape is not None:
+            if self.centroids.shape[0] != self.codec.latent_channels:
+                raise ConfigError(
+                    f"centroids have shape {self.centroids.shape}, the codec gives "
+                    f"{self.codec.latent_channels} channels"
+                )
+
+    # ---- episode state ----------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode on every stream; with ``seed``, also reseed the noise generator."""
+        self._states.clear()
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+
+    def reset_streams(self, stream_ids: Sequence[Hashable]) -> None:
+        """Start a new episode on the given streams only."""
+        for s in stream_ids:
+            self._states.pop(s, None)
+
+    def state(self, stream_id: Hashable = _SINGLE_STREAM) -> StreamState | None:
+        """The episode state of a stream (None before its first frame)."""
+        return self._states.get(stream_id)
+
+    # ---- frames -----------------------------------------------------------------------------
+    @property
+    def frame_multiple(self) -> int:
+        """Frame sides must be multiples of this (codec factor times the U-Net's)."""
+        net_cfg = getattr(self.net, "config", None)
+        net_factor = getattr(net_cfg, "downsample_factor", 1)
+        return int(self.codec.downsample_factor * net_factor)
+
+    def _check_frames(self, frames: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
+        if isinstance(frames, np.ndarray) and frames.ndim == 4:
+            for i in range(frames.shape[0]):
+                check_frame(frames[i], f"frames[{i}]")
+            batch = frames
+        elif isinstance(frames, (list, tuple)):
+            if not frames:
+                raise FrameError("frames is empty")
+            for i, f in enumerate(frames):
+                check_frame(f, f"frames[{i}]")
+            shapes = {f.shape for f in frames}
+            if len(shapes) > 1:
+                raise FrameError(
+                    f"all frames of a batch must share one shape, got {sorted(shapes)}"
+                )
+            batch = np.stack(frames)
+        else:
+            shape = getattr(frames, "shape", type(frames).__name__)
+            raise FrameError(f"frames must be (B, H, W, 3) uint8 or a list of frames, got {shape}")
+        if batch.shape[0] == 0:
+            raise FrameError("frames is empty")
+        m = self.frame_multiple
+        h, w = batch.shape[1:3]
+        if h % m or w % m:
+            raise FrameError(
+                f"frame size {h}x{w} must be a multiple of {m} for this model (codec factor "
+                f"{self.codec.downsample_factor}); resize the frames first"
+            )
+        return batch
+
+    def _sync(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
+    @torch.no_grad()
+    def encode(self, frames: np.ndarray) -> torch.Tensor:
+        """uint8 frames (B, H, W, 3) -> latents (B, C, h, w) on the FlowDec's device and dtype."""
+        from flowdec.codec import frames_to_tensor
+
+        x = frames_to_tensor(frames).to(device=self.device, dtype=self.dtype)
+        return self.codec.encode(x)
+
+    @torch.no_grad()
+    def decode(self, z: torch.Tensor) -> np.ndarray:
+        """Latents (B, C, h, w) -> uint8 frames (B, H, W, 3)."""
+        from flowdec.codec import tensor_to_frames
+
+        return tensor_to_frames(self.codec.decode(z.to(device=self.device, dtype=self.dtype)))
+
+    def draw_noise(self, shape: tuple[int, ...]) -> torch.Tensor:
+        """Standard normal noise of ``shape`` from the FlowDec's generator (drawn on the CPU)."""
+        return torch.randn(shape, generator=self.generator).to(device=self.device, dtype=self.dtype)
+
+    # ---- the algorithm in latent space ------------------------------------------------------
+    @torch.no_grad()
+    def step_latents(
+        self,
+        z_cor: torch.Tensor,
+        actions: Sequence[AtomicAction | None],
+        stream_ids: Sequence[Hashable],
+        encode_ms: float = 0.0,
+    ) -> LatentResult:
+        """Algorithm 2 on corrupted latents ``z_cor`` (B, C, h, w), one stream per row.
+
+        Updates each stream's state and returns the output latents with per-frame stats
+        (decode time not included; :meth:`restore_batch` fills it in).
+        """
+        cfg = self.config
+        b = z_cor.shape[0]
+        if len(actions) != b or len(stream_ids) != b:
+            raise ConfigError(
+                f"need one action and one stream id per frame: {b} frames, {len(actions)} "
+                f"actions, {len(stream_ids)} stream ids"
+            )
+        if len(set(stream_ids)) != b:
+            raise ConfigError(f"stream ids in one batch must be distinct, got {list(stream_ids)}")
+        for a in actions:
+            check_action(a)
+        z_cor = z_cor.to(device=self.device, dtype=self.dtype)
+
+        t0 = self._sync()
+        noise = self.draw_noise(tuple(z_cor.shape))
+        ids_c1 = torch.zeros(b, dtype=torch.long, device=self.device)
+        z_c1 = generate_latents(self.net, z_cor, None, ids_c1, noise, cfg.t_theta, cfg.steps)
+        t1 = self._sync()
+
+        # eq. 12 for every stream that has a previous frame and a centroid
+        prev = [self._states.get(s) for s in stream_ids]
+        first = [
+            a is None or p is None or p.z_prev_dec.shape != z_cor.shape[1:]
+            for a, p in zip(actions, prev, strict=True)
+        ]
+        w: list[float | None] = [None] * b
+        notes = [""] * b
+        if cfg.temporal_filter:
+            for i in range(b):
+                if first[i]:
+                    continue
+                if not self.centroids.has(actions[i]):
+                    notes[i] = f"no centroid for {actions[i].name}: c1 output kept"
+                    continue
+                diff = prev[i].z_prev_dec.to(torch.float32) - z_c1[i].to(torch.float32)
+                w[i] = float(self.centroids.distance(actions[i], diff))
+        need_c3 = [i for i in range(b) if w[i] is not None and w[i] > cfg.w_theta]
+        t2 = self._sync()
+
+        z_out = z_c1.clone()
+        w_tilde: list[float | None] = [None] * b
+        weights: list[tuple[float, float] | None] = [None] * b
+        if need_c3:
+            idx = torch.tensor(need_c3, device=self.device)
+            diff3 = torch.stack([prev[i].z_prev_cor - prev[i].z_prev_dec for i in need_c3])
+            ids3 = torch.tensor(
+                [embedding_id(actions[i]) for i in need_c3], dtype=torch.long, device=self.device
+            )
+            z3 = generate_latents(
+                self.net, z_cor[idx], diff3.to(self.dtype), ids3, noise[idx], cfg.t_theta, cfg.steps
+            )
+            for j, i in enumerate(need_c3):
+                diff = prev[i].z_prev_dec.to(torch.float32) - z3[j].to(torch.float32)
+                wt = float(self.centroids.distance(actions[i], diff))
+                w_tilde[i] = wt
+                if wt < w[i]:
+                    a1, a3 = wt / (wt + w[i]), w[i] / (wt + w[i])
+                    weights[i] = (a1, a3)
+                    z_out[i] = a1 * z_c1[i] + a3 * z3[j]
+        t3 = self._sync()
+
+        times = StageTimes(
+            encode=encode_ms, c1=(t1 - t0) * 1e3, filter=(t2 - t1) * 1e3, c3=(t3 - t2) * 1e3
+        )
+        stats = []
+        for i, s in enumerate(stream_ids):
+            index = 0 if first[i] else prev[i].index + 1
+            self._states[s] = StreamState(
+                z_prev_cor=z_cor[i].clone(), z_prev_dec=z_out[i].clone(), index=index
+            )
+            stats.append(
+                FrameStats(
+                    stream=s,
+                    index=index,
+                    action=None if actions[i] is None else actions[i].name,
+                    first_frame=first[i],
+                    w=w[i],
+                    w_tilde=w_tilde[i],
+                    c3_ran=w_tilde[i] is not None,
+                    fused=weights[i] is not None,
+                    weight_c1=None if weights[i] is None else weights[i][0],
+                    weight_c3=None if weights[i] is None else weights[i][1],
+                    evaluations=cfg.steps * (2 if w_tilde[i] is not None else 1),
+                    batch_size=b,
+                    ms=times,
+                    note=notes[i],
+                )
+            )
+        return LatentResult(z_out=z_out, z_c1=z_c1, stats=tuple(stats))
+
+    # ---- public frame API -------------------------------------------------------------------
+    def restore_batch(
+        self,
+        frames: np.ndarray | Sequence[np.ndarray],
+        actions: Sequence[AtomicAction | None],
+        stream_ids: Sequence[Hashable] | None = None,
+    ) -> BatchResult:
+        """Decorrupt B independent streams at once, one frame each (one state per stream).
+
+        Args:
+            frames: (B, H, W, 3) uint8 or a list of B HxWx3 uint8 frames of one shape.
+            actions: per stream, the atomic action since its previous frame (None = first frame).
+            stream_ids: hashable ids of the streams (default ``range(B)``).
+        """
+        batch = self._check_frames(frames)
+        b = batch.shape[0]
+        if stream_ids is None:
+            stream_ids = list(range(b))
+        t0 = self._sync()
+        z_cor = self.encode(batch)
+        t1 = self._sync()
+        result = self.step_latents(
+            z_cor, list(actions), list(stream_ids), encode_ms=(t1 - t0) * 1e3
+        )
+        t2 = self._sync()
+        out = self.decode(result.z_out)
+        t3 = self._sync()
+        decode_ms = (t3 - t2) * 1e3
+        stats = tuple(
+            dataclasses.replace(s, ms=dataclasses.replace(s.ms, decode=decode_ms))
+            for s in result.stats
+        )
+        self.history.extend(stats)
+        self.last_batch_stats = stats
+        self.last_stats = stats[-1]
+        return BatchResult(frames=out, latents=result.z_out, stats=stats)
+
+    def decorrupt_batch(
+        self,
+        frames: np.ndarray | Sequence[np.ndarray],
+        actions: Sequence[AtomicAction | None],
+        stream_ids: Sequence[Hashable] | None = None,
+    ) -> np.ndarray:
+        """Like :meth:`restore_batch` but returns only the frames (B, H, W, 3) uint8."""
+        return self.restore_batch(frames, actions, stream_ids).frames
+
+    def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
+        return self.restore_batch(frame[None], [action], [_SINGLE_STREAM]).frames[0]
+
+    def pop_history(self) -> list[FrameStats]:
+        """Return and clear the recorded per-frame stats."""
+        out = list(self.history)
+        self.history.clear()
+        return out
+
+    # ---- checkpoints ------------------------------------------------------------------------
+    def save_pretrained(self, folder: str | Path, extra: dict | None = None) -> Path:
+        """Write the model folder: JSON config, codec (D1's format), U-Net and centroids."""
+        from flowdec.checkpoint import FORMAT_VERSION, save_module_state, write_json
+        from flowdec.velocity import VelocityNet
+
+        if not isinstance(self.net, VelocityNet):
+            raise ConfigError("only a VelocityNet can be saved")
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.codec.save_pretrained(folder / CODEC_SUBDIR)
+        save_module_state(self.net, folder / VELOCITY_FILE)
+        if self.centroids is not None:
+            self.centroids.save(folder)
+        write_json(
+            folder / CONFIG_FILE,
+            {
+                "format": MODEL_FORMAT,
+                "format_version": FORMAT_VERSION,
+                "flowdec": self.config.to_dict(),
+                "velocity": self.net.config.to_dict(),
+                "codec_dir": CODEC_SUBDIR,
+                "velocity_file": VELOCITY_FILE,
+                "has_centroids": self.centroids is not None,
+                "extra": extra or {},
+            },
+        )
+        return folder
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path | None = None, **overrides) -> FlowDec:
+        """Load a folder written by :meth:`save_pretrained` (default: the shipped model).
+
+        ``overrides`` replace :class:`FlowDecConfig` fields (e.g. ``steps=5``, ``device="cuda"``).
+        A missing, truncated or mismatched file raises :class:`CheckpointError` naming it.
+        """
+        from flowdec.checkpoint import FORMAT_VERSION, load_module_state, read_json
+        from flowdec.codec import LatentCodec
+        from flowdec.velocity import VelocityNet, VelocityNetConfig
+
+        folder = Path(folder) if folder is not None else DEFAULT_MODEL_DIR
+        if not folder.is_dir():
+            raise CheckpointError(f"FlowDec model folder {folder} does not exist")
+        meta = read_json(folder / CONFIG_FILE)
+        if meta.get("format") != MODEL_FORMAT:
+            raise CheckpointError(f"{folder / CONFIG_FILE} is not a FlowDec model config")
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise CheckpointError(
+                f"{folder / CONFIG_FILE} has format_version {meta.get('format_version')!r}, "
+                f"this FlowDec reads {FORMAT_VERSION}"
+            )
+        try:
+            saved = FlowDecConfig.from_dict(meta["flowdec"])
+            net_config = VelocityNetConfig.from_dict(meta["velocity"])
+        except (KeyError, TypeError, ConfigError) as err:
+            raise CheckpointError(
+                f"{folder / CONFIG_FILE} is incomplete or invalid: {err}"
+            ) from None
+        config = FlowDecConfig.from_dict({**saved.to_dict(), **overrides})  # ConfigError if bad
+        try:
+            codec = LatentCodec.from_pretrained(folder / meta.get("codec_dir", CODEC_SUBDIR))
+        except CheckpointError:
+            raise
+        except FlowDecError as err:
+            raise CheckpointError(f"{folder / CODEC_SUBDIR}: {err}") from None
+        if codec.latent_channels != net_config.latent_channels:
+            raise CheckpointError(
+                f"{folder / CONFIG_FILE}: velocity net has {net_config.latent_channels} latent "
+                f"channels, the codec in {folder / CODEC_SUBDIR} gives {codec.latent_channels}"
+            )
+        net = VelocityNet(net_config)
+        load_module_state(net, folder / meta.get("velocity_file", VELOCITY_FILE))
+        centroids = None
+        if meta.get("has_centroids", True):
+            centroids = ActionCentroids.load(folder)
+            if centroids.shape is not None and centroids.shape[0] != codec.latent_channels:
+                raise CheckpointError(
+                    f"{folder}: centroids have shape {centroids.shape}, the codec gives "
+                    f"{codec.latent_channels} channels"
+                )
+        return cls(codec, net, centroids, config)
+
+
+def _make_flowdec(path: str | Path | None = None, **overrides) -> FlowDec:
+    """Registry factory: the full FlowDec (shipped default folder when ``path`` is None)."""
+    return FlowDec.from_pretrained(path, **overrides)
+
+
+def _make_flowdec_c1(path: str | Path | None = None, **overrides) -> FlowDec:
+    """Registry factory: c1 only, no temporal filter."""
+    overrides["temporal_filter"] = False
+    return FlowDec.from_pretrained(path, **overrides)
+
+
+if "flowdec" not in DECORRUPTORS:
+    DECORRUPTORS.register("flowdec", _make_flowdec)
+if "flowdec-c1" not in DECORRUPTORS:
+    DECORRUPTORS.register("flowdec-c1", _make_flowdec_c1)

@@ -1,0 +1,799 @@
+"""``flowdec train-flow``: train FlowDec's velocity network, build the action centroids, export.
+
+Algorithm 1 of the paper: encode the clean current and previous frames of every pair with the
+frozen codec (cached once: the clean latents never change), build the action centroids from them
+(eq. 11), then train with the CFM loss of eq. 9 on the linear path, conditions c1/c2/c3 of eq. 10
+drawn per sample with the appendix schedule, and synthetic training corruptions
+(:class:`flowdec.augment.TrainingCorruptor`, the same draw for the current and previous frame;
+never the evaluation corruptions). c3's ``z_prev_denoised`` is the model's own no-grad c1
+decorruption of the *previous* augmented latent (eq. 14 start, ``--rollout-steps`` Euler steps).
+
+Speed on CPUs: encoding augmented frames costs far more than a U-Net step on 16x16 latents, so by
+default ``--aug-variants K`` corrupted versions of every pair are encoded once into a latent pool
+and training samples (pair, variant) from it with fresh noise, times and conditions each step.
+``--aug-variants 0`` corrupts and encodes afresh every step (the faithful setting; use it on a GPU).
+
+AdamW, warm-up then cosine decay from ``--lr`` to ``--lr-min``, optional EMA, gradient clipping.
+Every random draw of step s comes from a generator seeded by (seed, s), so ``--resume`` continues
+exactly. The output folder is a complete FlowDec model (``FlowDec.from_pretrained(out)``), with
+``README.md`` (model card) and ``training.json``; resumable state lives in ``out/train_state``.
+
+Example::
+
+    flowdec train-flow --codec flowdec/pretrained/codec-miniworld-128 --data data/pairs-train \\
+        --out runs/flow --epochs 20 --batch-size 32 --seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from flowdec.actions import AtomicAction
+from flowdec.centroids import ActionCentroids
+from flowdec.checkpoint import (
+    flatten_optimizer_state,
+    load_module_state,
+    load_tensors,
+    read_json,
+    save_module_state,
+    save_tensors,
+    unflatten_optimizer_state,
+    write_json,
+)
+from flowdec.conditions import Condition, build_conditions, condition_weights, sample_conditions
+from flowdec.data import FramePair
+from flowdec.errors import CheckpointError, ConfigError
+from flowdec.filter import FlowDec, FlowDecConfig, generate_latents
+from flowdec.path import LinearPath, cfm_loss
+from flowdec.velocity import VelocityNet, VelocityNetConfig, count_parameters
+
+STATE_DIR = "train_state"
+
+#: (current (B,3,H,W), previous (B,3,H,W), generator) in [0, 1] -> corrupted pair, same draw.
+PairCorruptor = Callable[[torch.Tensor, torch.Tensor, torch.Generator], tuple]
+
+
+@dataclass(frozen=True)
+class FlowTrainConfig:
+    """Training hyperparameters (appendix defaults where the paper gives them).
+
+    Attributes:
+        epochs: passes over the pairs (the schedule's E); ignored for length if ``steps`` is set.
+        steps: total optimizer steps (overrides the length given by ``epochs``).
+        batch_size: pairs per step.
+        lr, lr_min: AdamW learning rate, cosine-decayed to ``lr_min`` (release: 5e-5 -> 1e-5).
+        warmup_steps: linear warm-up steps.
+        weight_decay: AdamW weight decay.
+        ema_decay: EMA of the weights (0 disables); the exported model uses the EMA weights.
+        grad_clip: max gradient norm (0 disables).
+        seed: seeds every draw (data order, noise, times, conditions, corruptions).
+        rollout_steps: Euler steps of c3's no-grad self-decorruption of the previous frame.
+        t_theta: eq. 14 start of that rollout (and of the exported model's inference).
+        aug_variants: corrupted variants per pair encoded once into a pool (0: fresh per step).
+        val_pairs: pairs held out for the validation metric.
+        checkpoint_every: steps between resumable checkpoints (and model exports).
+        log_every: steps between log lines in ``training.json``.
+    """
+
+    epochs: int = 20
+    steps: int | None = None
+    batch_size: int = 32
+    lr: float = 5e-5
+    lr_min: float = 1e-5
+    warmup_steps: int = 100
+    weight_decay: float = 0.0
+    ema_decay: float = 0.999
+    grad_clip: float = 1.0
+    seed: int = 0
+    rollout_steps: int = 5
+    t_theta: float = 0.95
+    aug_variants: int = 4
+    val_pairs: int = 32
+    checkpoint_every: int = 200
+    log_every: int = 20
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1:
+            raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
+        if self.steps is not None and self.steps < 1:
+            raise ConfigError(f"steps must be >= 1, got {self.steps}")
+        if self.batch_size < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not (self.lr > 0 and 0 <= self.lr_min <= self.lr):
+            raise ConfigError(f"need lr > 0 and 0 <= lr_min <= lr, got {self.lr}, {self.lr_min}")
+        if not 0 <= self.ema_decay < 1:
+            raise ConfigError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
+        if self.aug_variants < 0 or self.val_pairs < 0 or self.rollout_steps < 1:
+            raise ConfigError("aug_variants and val_pairs must be >= 0, rollout_steps >= 1")
+        if self.checkpoint_every < 1 or self.log_every < 1:
+            raise ConfigError("checkpoint_every and log_every must be >= 1")
+
+
+@dataclass
+class LatentPairs:
+    """Encoded training pairs. Latents (N, C, h, w); pools (N, K, C, h, w) or None.
+
+    ``frames_cur``/``frames_prev`` (N, H, W, 3) uint8 are kept only for fresh augmentation.
+    """
+
+    action_ids: torch.Tensor
+    z_cur: torch.Tensor
+    z_prev: torch.Tensor
+    aug_cur: torch.Tensor | None = None
+    aug_prev: torch.Tensor | None = None
+    frames_cur: torch.Tensor | None = None
+    frames_prev: torch.Tensor | None = None
+    frame_hw: tuple[int, int] = (0, 0)
+
+    def __len__(self) -> int:
+        return int(self.action_ids.shape[0])
+
+    def subset(self, idx: torch.Tensor) -> LatentPairs:
+        def pick(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t[idx]
+
+        return LatentPairs(
+            self.action_ids[idx],
+            self.z_cur[idx],
+            self.z_prev[idx],
+            pick(self.aug_cur),
+            pick(self.aug_prev),
+            pick(self.frames_cur),
+            pick(self.frames_prev),
+            self.frame_hw,
+        )
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` did."""
+
+    out_dir: Path
+    steps: int
+    final_loss: float
+    losses: tuple[float, ...]
+    wall_s: float
+    val: dict
+
+
+def default_corruptor(seed: int = 0) -> PairCorruptor:
+    """D1's :class:`flowdec.augment.TrainingCorruptor` as a pair corruptor on [0, 1] tensors."""
+    from flowdec.augment import TrainingCorruptor
+
+    corruptor = TrainingCorruptor()
+
+    def corrupt_pair(cur: torch.Tensor, prev: torch.Tensor, gen: torch.Generator):
+        return corruptor.corrupt_pair(cur, prev, gen)
+
+    return corrupt_pair
+
+
+def _to01(frames: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1]."""
+    return frames.permute(0, 3, 1, 2).float() / 255.0
+
+
+def _step_generator(seed: int, step: int, salt: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed((seed * 1_000_003 + step * 7919 + salt) % (2**63))
+
+
+@torch.no_grad()
+def encode_pairs(
+    pairs: Iterable[FramePair],
+    codec,
+    corruptor: PairCorruptor | None,
+    aug_variants: int,
+    seed: int = 0,
+    max_pairs: int | None = None,
+    chunk: int = 32,
+    device: str | torch.device = "cpu",
+    keep_frames: bool = False,
+    progress: bool = True,
+) -> LatentPairs:
+    """Encode clean latents (and ``aug_variants`` corrupted variants) of ``pairs``, streaming."""
+    device = torch.device(device)
+    ids: list[int] = []
+    zc, zp, ac, ap, fc, fp = [], [], [], [], [], []
+    hw: tuple[int, int] | None = None
+    buf: list[FramePair] = []
+    bar = tqdm(total=max_pairs, desc="encode pairs", unit="pair", disable=not progress)
+
+    def flush() -> None:
+        nonlocal hw
+        if not buf:
+            return
+        cur = torch.from_numpy(np.stack([p.current for p in buf]))
+        prev = torch.from_numpy(np.stack([p.previous for p in buf]))
+        if hw is None:
+            hw = (cur.shape[1], cur.shape[2])
+        elif (cur.shape[1], cur.shape[2]) != hw:
+            raise ConfigError(
+                f"pairs have frames of {tuple(cur.shape[1:3])} and {hw}: use one size"
+            )
+        c01, p01 = _to01(cur), _to01(prev)
+        zc.append(codec.encode((c01 * 2 - 1).to(device)).float().cpu())
+        zp.append(codec.encode((p01 * 2 - 1).to(device)).float().cpu())
+        if aug_variants:
+            vc, vp = [], []
+            for k in range(aug_variants):
+                gen = _step_generator(seed, len(ids), salt=1 + k)
+                c_aug, p_aug = corruptor(c01, p01, gen)
+                vc.append(codec.encode((c_aug.clamp(0, 1) * 2 - 1).to(device)).float().cpu())
+                vp.append(codec.encode((p_aug.clamp(0, 1) * 2 - 1).to(device)).float().cpu())
+            ac.append(torch.stack(vc, 1))
+            ap.append(torch.stack(vp, 1))
+        if keep_frames:
+            fc.append(cur)
+            fp.append(prev)
+        ids.extend(p.action.embedding_id for p in buf)
+        bar.update(len(buf))
+        buf.clear()
+
+    for pair in pairs:
+        if max_pairs is not None and len(ids) + len(buf) >= max_pairs:
+            break
+        if not isinstance(pair, FramePair):
+            raise ConfigError(f"training data must yield FramePair, got {type(pair).__name__}")
+        buf.append(pair)
+        if len(buf) >= chunk:
+            flush()
+    flush()
+    bar.close()
+    if not ids:
+        raise ConfigError("no training pairs were read")
+    return LatentPairs(
+        action_ids=torch.tensor(ids, dtype=torch.long),
+        z_cur=torch.cat(zc),
+        z_prev=torch.cat(zp),
+        aug_cur=torch.cat(ac) if ac else None,
+        aug_prev=torch.cat(ap) if ap else None,
+        frames_cur=torch.cat(fc) if fc else None,
+        frames_prev=torch.cat(fp) if fp else None,
+        frame_hw=hw,
+    )
+
+
+def centroids_from_latents(data: LatentPairs) -> ActionCentroids:
+    """Eq. 11 from cached clean latents: per action, stats of z_prev - z_cur."""
+    cents = ActionCentroids(shape=tuple(data.z_cur.shape[1:]))
+    for action in AtomicAction:
+        mask = data.action_ids == action.embedding_id
+        if bool(mask.any()):
+            cents.update(action, data.z_prev[mask] - data.z_cur[mask])
+    return cents
+
+
+def lr_at(step: int, total: int, cfg: FlowTrainConfig) -> float:
+    """Linear warm-up, then cosine decay from cfg.lr to cfg.lr_min at ``total``."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    p = min(1.0, (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * p))
+
+
+class _Ema:
+    def __init__(self, net: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.shadow = {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, net: torch.nn.Module, step: int) -> None:
+        d = min(self.decay, (1 + step) / (10 + step))
+        for k, v in net.state_dict().items():
+            if v.dtype.is_floating_point:
+                self.shadow[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                self.shadow[k].copy_(v)
+
+    def copy_to(self, net: torch.nn.Module) -> None:
+        net.load_state_dict(self.shadow)
+
+
+def _augmented_latents(
+    data: LatentPairs, idx: torch.Tensor, gen: torch.Generator, codec, corruptor, device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    if data.aug_cur is not None:
+        k = torch.randint(data.aug_cur.shape[1], (idx.shape[0],), generator=gen)
+        return data.aug_cur[idx, k].to(device), data.aug_prev[idx, k].to(device)
+    c01, p01 = _to01(data.frames_cur[idx]), _to01(data.frames_prev[idx])
+    c_aug, p_aug = corruptor(c01, p01, gen)
+    with torch.no_grad():
+        zc = codec.encode((c_aug.clamp(0, 1) * 2 - 1).to(device)).float()
+        zp = codec.encode((p_aug.clamp(0, 1) * 2 - 1).to(device)).float()
+    return zc, zp
+
+
+def train_step_loss(
+    net: VelocityNet,
+    z1: torch.Tensor,
+    z_prev_gt: torch.Tensor,
+    z_cur_aug: torch.Tensor,
+    z_prev_aug: torch.Tensor,
+    action_ids: torch.Tensor,
+    progress: float,
+    gen: torch.Generator,
+    cfg: FlowTrainConfig,
+) -> tuple[torch.Tensor, dict]:
+    """The eq. 9 loss of one batch under the schedule's conditions (latents (B, C, h, w))."""
+    device = z1.device
+    b = z1.shape[0]
+    kinds = sample_conditions(b, progress, gen)
+    z_prev_den = None
+    is3 = (kinds == Condition.C3).nonzero().flatten()
+    if is3.numel():
+        # the model's own decorruption of the PREVIOUS augmented frame, with c1 (no grad)
+        was_training = net.training
+        net.eval()
+        with torch.no_grad():
+            noise = torch.randn(z_prev_aug[is3].shape, generator=gen).to(device)
+            zeros = torch.zeros(is3.numel(), dtype=torch.long, device=device)
+            den = generate_latents(
+                net, z_prev_aug[is3.to(device)], None, zeros, noise, cfg.t_theta, cfg.rollout_steps
+            )
+        net.train(was_training)
+        z_prev_den = z_prev_gt.clone()
+        z_prev_den[is3.to(device)] = den.to(z_prev_den.dtype)
+    cond = build_conditions(kinds, z_cur_aug, z_prev_aug, z_prev_gt, action_ids, z_prev_den)
+    z0 = torch.randn(z1.shape, generator=gen).to(device)
+    t = torch.rand(b, generator=gen).to(device)
+    ps = LinearPath().sample(z0, z1, t)
+    v = net(ps.z_t, ps.t, cond.z_cur, cond.diff, cond.action_ids)
+    loss = cfm_loss(v, ps.target)
+    counts = {f"c{k}": int((kinds == k).sum()) for k in (1, 2, 3)}
+    return loss, counts
+
+
+@torch.no_grad()
+def validate(net: VelocityNet, val: LatentPairs, cfg: FlowTrainConfig, steps: int = 5) -> dict:
+    """Latent MSE to the clean latent: corrupted input vs c1 decorruption (seeded, variant 0)."""
+    if val is None or len(val) == 0 or val.aug_cur is None:
+        return {}
+    was = net.training
+    net.eval()
+    device = next(net.parameters()).device
+    zc_aug = val.aug_cur[:, 0].to(device)
+    gen = torch.Generator().manual_seed(12345)
+    noise = torch.randn(zc_aug.shape, generator=gen).to(device)
+    zeros = torch.zeros(len(val), dtype=torch.long, device=device)
+    out = generate_latents(net, zc_aug, None, zeros, noise, cfg.t_theta, steps).float().cpu()
+    net.train(was)
+    return {
+        "val_mse_input": float(((val.aug_cur[:, 0] - val.z_cur) ** 2).mean()),
+        "val_mse_c1": float(((out - val.z_cur) ** 2).mean()),
+        "val_pairs": len(val),
+        "val_steps": steps,
+    }
+
+
+def _hardware(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"CUDA {torch.cuda.get_device_name(device)}"
+    return f"CPU {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads"
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def _save_state(out: Path, net, ema, opt, step: int, info: dict) -> None:
+    sd = out / STATE_DIR
+    sd.mkdir(parents=True, exist_ok=True)
+    save_module_state(net, sd / "net.safetensors")
+    if ema is not None:
+        save_tensors(sd / "ema.safetensors", ema.shadow)
+    tensors, skeleton = flatten_optimizer_state(opt.state_dict())
+    save_tensors(sd / "optimizer.safetensors", tensors)
+    write_json(sd / "state.json", {"step": step, "optimizer": skeleton, **info})
+
+
+def _load_state(out: Path, net, ema, opt) -> dict:
+    sd = out / STATE_DIR
+    meta = read_json(sd / "state.json")
+    load_module_state(net, sd / "net.safetensors")
+    if ema is not None:
+        ema.shadow = load_tensors(
+            sd / "ema.safetensors", {k: tuple(v.shape) for k, v in ema.shadow.items()}
+        )
+    tensors = load_tensors(sd / "optimizer.safetensors")
+    try:
+        opt.load_state_dict(unflatten_optimizer_state(tensors, meta["optimizer"]))
+    except (ValueError, KeyError, RuntimeError) as err:
+        raise CheckpointError(
+            f"{sd / 'optimizer.safetensors'} does not fit the model: {err}"
+        ) from None
+    return meta
+
+
+def export_model(
+    out: Path,
+    codec,
+    net: VelocityNet,
+    centroids: ActionCentroids,
+    ema,
+    card: dict,
+    infer_steps: int = 20,
+) -> None:
+    """Write the FlowDec model folder (EMA weights if any), README.md and training.json."""
+    export_net = VelocityNet(net.config)  # a CPU copy: the training net stays where it is
+    if ema is not None:
+        ema.copy_to(export_net)
+    else:
+        export_net.load_state_dict(net.state_dict())
+    fd = FlowDec(
+        codec,
+        export_net,
+        centroids,
+        FlowDecConfig(t_theta=card["config"]["t_theta"], steps=infer_steps),
+    )
+    fd.save_pretrained(out, extra={"training": {k: card[k] for k in ("steps", "pairs", "wall_s")}})
+    codec.to(next(net.parameters()).device)
+    write_json(out / "training.json", card)
+    (out / "README.md").write_text(model_card_text(card))
+
+
+def model_card_text(card: dict) -> str:
+    cfg = card["config"]
+    val = card.get("val", {})
+    lines = [
+        "# FlowDec velocity network (model card)",
+        "",
+        "Latent conditional flow matching decorruptor (paper section 3), trained by "
+        "`flowdec train-flow`.",
+        "",
+        f"- command: `{card['command']}`",
+        f"- data: {card['pairs']} pairs from {card['data']} "
+        f"(frames {card['frame_hw'][0]}x{card['frame_hw'][1]}, actions {card['action_counts']})",
+        f"- validation: {card['val_pairs']} held-out pairs",
+        f"- steps: {card['steps']} of {card['total_steps']} (batch {cfg['batch_size']}, "
+        f"{card['epochs_done']:.2f} epochs of schedule E={card['epochs']})",
+        f"- wall time: {card['wall_s']:.0f} s on {card['hardware']}",
+        f"- lr {cfg['lr']} -> {cfg['lr_min']} cosine, warm-up {cfg['warmup_steps']}, EMA "
+        f"{cfg['ema_decay']}, grad clip {cfg['grad_clip']}, aug variants {cfg['aug_variants']}, "
+        f"rollout steps {cfg['rollout_steps']}, seed {cfg['seed']}",
+        f"- velocity net: {card['net_params']} parameters, {card['net_config']}",
+        f"- codec: {card['codec']}",
+        f"- final loss (mean of last {card['loss_window']} steps): {card['final_loss']:.4f}",
+    ]
+    if val:
+        lines.append(
+            f"- held-out latent MSE to clean: corrupted input {val.get('val_mse_input', 0):.4f}, "
+            f"c1 decorruption ({val.get('val_steps')} steps) {val.get('val_mse_c1', 0):.4f}"
+        )
+    lines += ["", f"git commit {card.get('git', '')}; written {card['written']}", ""]
+    return "\n".join(lines)
+
+
+def train(
+    codec,
+    data: LatentPairs,
+    out_dir: str | Path,
+    cfg: FlowTrainConfig,
+    net_config: VelocityNetConfig | None = None,
+    corruptor: PairCorruptor | None = None,
+    resume: bool = False,
+    device: str | torch.device = "cpu",
+    command: str = "",
+    data_name: str = "",
+    progress: bool = True,
+    infer_steps: int = 20,
+) -> TrainResult:
+    """Train on encoded ``data`` and write a FlowDec model folder to ``out_dir``."""
+    device = torch.device(device)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if data.aug_cur is None and (data.frames_cur is None or corruptor is None):
+        raise ConfigError("fresh augmentation (aug_variants 0) needs the frames and a corruptor")
+    n_total = len(data)
+    n_val = min(cfg.val_pairs, n_total // 5)
+    perm0 = torch.randperm(n_total, generator=torch.Generator().manual_seed(cfg.seed))
+    val = data.subset(perm0[:n_val]) if n_val else None
+    train_data = data.subset(perm0[n_val:])
+    n = len(train_data)
+    spe = max(1, math.ceil(n / cfg.batch_size))
+    total = cfg.steps if cfg.steps is not None else cfg.epochs * spe
+    epochs = cfg.epochs if cfg.steps is None else max(1, math.ceil(total / spe))
+
+    net_config = net_config or VelocityNetConfig(latent_channels=int(data.z_cur.shape[1]))
+    if net_config.latent_channels != data.z_cur.shape[1]:
+        raise ConfigError(
+            f"net has {net_config.latent_channels} latent channels, data {data.z_cur.shape[1]}"
+        )
+    net = VelocityNet(net_config, seed=cfg.seed)
+    net.to(device).train()
+    codec.to(device).eval()
+    for p in codec.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = _Ema(net, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    centroids = centroids_from_latents(data)  # algorithm 1: centroids from all clean pairs
+
+    step, losses, log, wall_before = 0, [], [], 0.0
+    if resume and (out / STATE_DIR / "state.json").is_file():
+        meta = _load_state(out, net, ema, opt)
+        if meta.get("net_config") != net_config.to_dict():
+            raise CheckpointError(f"{out / STATE_DIR}: net config differs from this run's")
+        step, losses, log = meta["step"], meta.get("losses", []), meta.get("log", [])
+        wall_before = meta.get("wall_s", 0.0)
+    elif resume:
+        print(f"no state in {out / STATE_DIR}; starting fresh", file=sys.stderr)
+
+    t_start = time.perf_counter()
+    action_counts = {a.name: int((data.action_ids == a.embedding_id).sum()) for a in AtomicAction}
+    action_counts = {k: v for k, v in action_counts.items() if v}
+
+    def card(val_metrics: dict) -> dict:
+        window = min(len(losses), 50)
+        return {
+            "command": command,
+            "data": data_name,
+            "pairs": n_total,
+            "val_pairs": n_val,
+            "frame_hw": list(data.frame_hw),
+            "action_counts": action_counts,
+            "steps": step,
+            "total_steps": total,
+            "epochs": epochs,
+            "epochs_done": step / spe,
+            "wall_s": wall_before + time.perf_counter() - t_start,
+            "hardware": _hardware(device),
+            "config": dataclasses.asdict(cfg),
+            "net_config": net_config.to_dict(),
+            "net_params": count_parameters(net),
+            "codec": getattr(codec, "config", None).to_dict()
+            if hasattr(getattr(codec, "config", None), "to_dict")
+            else str(type(codec)),
+            "final_loss": float(np.mean(losses[-window:])) if window else float("nan"),
+            "loss_window": window,
+            "val": val_metrics,
+            "log": log,
+            "git": _git_commit(),
+            "written": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        }
+
+    def checkpoint(val_metrics: dict) -> None:
+        info = {
+            "net_config": net_config.to_dict(),
+            "losses": losses[-2000:],
+            "log": log,
+            "wall_s": wall_before + time.perf_counter() - t_start,
+        }
+        _save_state(out, net, ema, opt, step, info)
+        export_model(out, codec, net, centroids, ema, card(val_metrics), infer_steps)
+
+    bar = tqdm(total=total, initial=step, desc="train-flow", unit="step", disable=not progress)
+    val_metrics: dict = {}
+    while step < total:
+        epoch = step // spe
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(cfg.seed + 101 * epoch))
+        pos = (step % spe) * cfg.batch_size
+        idx = perm[pos : pos + cfg.batch_size]
+        if idx.numel() < cfg.batch_size:  # last partial batch: top up from the epoch start
+            idx = torch.cat([idx, perm[: cfg.batch_size - idx.numel()]])[: min(cfg.batch_size, n)]
+        gen = _step_generator(cfg.seed, step)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, total, cfg)
+        z_cur_aug, z_prev_aug = _augmented_latents(train_data, idx, gen, codec, corruptor, device)
+        progress_e = min(epoch, epochs - 1) / epochs
+        loss, counts = train_step_loss(
+            net,
+            train_data.z_cur[idx].to(device),
+            train_data.z_prev[idx].to(device),
+            z_cur_aug,
+            z_prev_aug,
+            train_data.action_ids[idx].to(device),
+            progress_e,
+            gen,
+            cfg,
+        )
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = None
+        if cfg.grad_clip > 0:
+            gnorm = float(torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip))
+        opt.step()
+        if ema is not None:
+            ema.update(net, step)
+        step += 1
+        losses.append(float(loss.detach()))
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
+        if step % cfg.log_every == 0 or step == total:
+            w = condition_weights(progress_e)
+            log.append(
+                {
+                    "step": step,
+                    "loss": float(np.mean(losses[-cfg.log_every :])),
+                    "lr": opt.param_groups[0]["lr"],
+                    "grad_norm": gnorm,
+                    "epoch": epoch,
+                    "weights": [round(x, 4) for x in w],
+                    **counts,
+                }
+            )
+        if step % cfg.checkpoint_every == 0 or step == total:
+            val_metrics = validate(net, val, cfg)
+            if val_metrics:
+                log.append({"step": step, **val_metrics})
+                bar.write(f"step {step}: loss {np.mean(losses[-50:]):.4f} val {val_metrics}")
+            checkpoint(val_metrics)
+    bar.close()
+    if not (out / "flowdec_config.json").is_file():  # resumed a finished run
+        checkpoint(validate(net, val, cfg))
+    wall = wall_before + time.perf_counter() - t_start
+    return TrainResult(
+        out,
+        step,
+        float(np.mean(losses[-50:])) if losses else float("nan"),
+        tuple(losses),
+        wall,
+        val_metrics,
+    )
+
+
+# ---- command line ------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--codec", default=None, help="LatentCodec folder (default: the shipped codec)")
+    p.add_argument(
+        "--data",
+        action="append",
+        required=True,
+        help="collected pairs folder (evaluation.collect.iter_pairs; repeatable)",
+    )
+    p.add_argument("--out", required=True, help="output model folder")
+    p.add_argument("--max-pairs", type=int, default=None, help="cap on pairs read")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--steps", type=int, default=None, help="total steps (overrides --epochs)")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=5e-5)
+    p.add_argument("--lr-min", type=float, default=1e-5)
+    p.add_argument("--warmup-steps", type=int, default=100)
+    p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--ema", type=float, default=0.999, help="EMA decay (0 disables)")
+    p.add_argument("--grad-clip", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rollout-steps", type=int, default=5)
+    p.add_argument("--t-theta", type=float, default=0.95)
+    p.add_argument(
+        "--aug-variants",
+        type=int,
+        default=4,
+        help="corrupted variants per pair encoded once (0: fresh every step)",
+    )
+    p.add_argument("--val-pairs", type=int, default=32)
+    p.add_argument("--checkpoint-every", type=int, default=200)
+    p.add_argument("--log-every", type=int, default=20)
+    p.add_argument("--channels", default="32,64,128", help="U-Net block_out_channels")
+    p.add_argument("--layers-per-block", type=int, default=1)
+    p.add_argument("--no-attention", action="store_true")
+    p.add_argument("--infer-steps", type=int, default=20, help="Euler steps saved in the config")
+    p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/train_state")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _iter_all(dirs: list[str], seed: int) -> Iterable[FramePair]:
+    from evaluation.collect import iter_pairs
+
+    for i, d in enumerate(dirs):
+        if not Path(d).is_dir():
+            raise ConfigError(f"--data {d} is not a folder")
+        yield from iter_pairs(d, seed=seed + i)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("--device cuda asked for but CUDA is not available")
+    return torch.device(name)
+
+
+def run(args: argparse.Namespace) -> int:
+    from flowdec.codec import DEFAULT_CODEC_DIR, LatentCodec
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    cfg = FlowTrainConfig(
+        epochs=args.epochs,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        lr_min=args.lr_min,
+        warmup_steps=args.warmup_steps,
+        weight_decay=args.weight_decay,
+        ema_decay=args.ema,
+        grad_clip=args.grad_clip,
+        seed=args.seed,
+        rollout_steps=args.rollout_steps,
+        t_theta=args.t_theta,
+        aug_variants=args.aug_variants,
+        val_pairs=args.val_pairs,
+        checkpoint_every=args.checkpoint_every,
+        log_every=args.log_every,
+    )
+    codec = LatentCodec.from_pretrained(args.codec or DEFAULT_CODEC_DIR, device=device)
+    net_config = VelocityNetConfig(
+        latent_channels=codec.latent_channels,
+        block_out_channels=tuple(int(c) for c in args.channels.split(",")),
+        layers_per_block=args.layers_per_block,
+        attention=not args.no_attention,
+    )
+    corruptor = default_corruptor(args.seed)
+    data = encode_pairs(
+        _iter_all(args.data, args.seed),
+        codec,
+        corruptor,
+        cfg.aug_variants,
+        seed=args.seed,
+        max_pairs=args.max_pairs,
+        device=device,
+        keep_frames=cfg.aug_variants == 0,
+        progress=not args.no_progress,
+    )
+    command = (
+        "flowdec train-flow " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        if len(sys.argv) > 1 and sys.argv[1] == "train-flow"
+        else "flowdec train-flow (API)"
+    )
+    result = train(
+        codec,
+        data,
+        args.out,
+        cfg,
+        net_config,
+        corruptor,
+        resume=args.resume,
+        device=device,
+        command=command,
+        data_name=", ".join(args.data),
+        progress=not args.no_progress,
+        infer_steps=args.infer_steps,
+    )
+    print(
+        json.dumps(
+            {
+                "out": str(result.out_dir),
+                "steps": result.steps,
+                "final_loss": result.final_loss,
+                "wall_s": round(result.wall_s, 1),
+                "val": result.val,
+            }
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    parser = argparse.ArgumentParser(prog="flowdec train-flow")
+    add_arguments(parser)
+    raise SystemExit(run(parser.parse_args()))

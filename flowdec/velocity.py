@@ -1,0 +1,212 @@
+"""The velocity network v_theta(z_t, c, t) of FlowDec's latent conditional flow matching.
+
+A diffusers :class:`~diffusers.UNet2DModel` (the ADM-style U-Net of the paper's release) whose
+input is the channel concatenation ``[z_t, z_cur, diff]`` (3C channels for C-channel latents) and
+whose output is the C-channel velocity. The atomic action enters as a learned class embedding
+(``num_class_embeds = flowdec.actions.NUM_IDS``; id 0 = "none", used by condition c1 and the first
+frame of an episode) that diffusers adds to the time embedding, exactly as the release does.
+
+Time: the flow time ``t`` lives in [0, 1] (t = 1 is data). diffusers' sinusoidal ``Timesteps``
+projection multiplies the time by frequencies ``exp(-ln(10000) k / (d/2))`` in (1e-4, 1], which is
+tuned for integer timesteps 0-999: fed directly, t in [0, 1] would only reach the first radian of
+the fastest frequency and all embeddings would look alike. We therefore feed ``t * time_scale``
+(``time_scale = 1000`` by default; set it to 1 to reproduce the release, which feeds t directly).
+
+Why UNet2DModel and not our own: it is tested, supports the class embedding we need, runs on the
+CPU and CUDA, and its config round-trips. The default ``(32, 64, 128)`` channels with one layer
+per block and attention only at the lowest resolution cost ~7 ms per evaluation at batch 1 on
+4x16x16 latents on 2 CPU cores (~11 ms on 4x28x28), so 5 Euler steps plus the codec fit in
+100 ms per 128x128 frame (see ``benchmarks/latency.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from flowdec.actions import NUM_IDS
+from flowdec.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class VelocityNetConfig:
+    """Hyperparameters of :class:`VelocityNet` (saved as JSON beside the weights).
+
+    Attributes:
+        latent_channels: C, channels of the codec's latents (input is 3C, output C).
+        block_out_channels: U-Net channels per resolution level.
+        layers_per_block: ResNet layers per U-Net block.
+        attention: self-attention at the lowest resolution (down/up block and mid block).
+        num_action_ids: size of the action embedding table (id 0 = none).
+        time_scale: multiplier of t in [0, 1] before the sinusoidal embedding (see module doc).
+        norm_num_groups: GroupNorm groups (must divide every entry of ``block_out_channels``).
+        dropout: dropout in the ResNet blocks.
+        attention_head_dim: channels per attention head.
+    """
+
+    latent_channels: int = 4
+    block_out_channels: tuple[int, ...] = (32, 64, 128)
+    layers_per_block: int = 1
+    attention: bool = True
+    num_action_ids: int = NUM_IDS
+    time_scale: float = 1000.0
+    norm_num_groups: int = 16
+    dropout: float = 0.0
+    attention_head_dim: int = 32
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "block_out_channels", tuple(int(c) for c in self.block_out_channels)
+        )
+        if self.latent_channels < 1:
+            raise ConfigError(f"latent_channels must be >= 1, got {self.latent_channels}")
+        if len(self.block_out_channels) < 1:
+            raise ConfigError("block_out_channels must list at least one level")
+        for c in self.block_out_channels:
+            if c < 1 or c % self.norm_num_groups:
+                raise ConfigError(
+                    f"every block_out_channels entry must be a positive multiple of "
+                    f"norm_num_groups={self.norm_num_groups}, got {self.block_out_channels}"
+                )
+        if self.layers_per_block < 1:
+            raise ConfigError(f"layers_per_block must be >= 1, got {self.layers_per_block}")
+        if self.num_action_ids < 1:
+            raise ConfigError(f"num_action_ids must be >= 1, got {self.num_action_ids}")
+        if not self.time_scale > 0:
+            raise ConfigError(f"time_scale must be > 0, got {self.time_scale}")
+
+    @property
+    def downsample_factor(self) -> int:
+        """Latent sides must be divisible by this (one halving per level after the first)."""
+        return 2 ** (len(self.block_out_channels) - 1)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["block_out_channels"] = list(self.block_out_channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> VelocityNetConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown VelocityNetConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+class VelocityNet(nn.Module):
+    """v_theta([z_t, z_cur, diff], action, t) -> velocity, all latents of shape (B, C, h, w)."""
+
+    def __init__(self, config: VelocityNetConfig | None = None, seed: int | None = None):
+        super().__init__()
+        self.config = config or VelocityNetConfig()
+        with torch.random.fork_rng(devices=[]):  # the global RNG is left untouched
+            if seed is not None:
+                torch.manual_seed(seed)
+            self.unet = self._build_unet()
+
+    def _build_unet(self):
+        from diffusers import UNet2DModel  # heavy import, only when a net is built
+
+        cfg = self.config
+        n = len(cfg.block_out_channels)
+        down = ["DownBlock2D"] * n
+        up = ["UpBlock2D"] * n
+        if cfg.attention:
+            down[-1] = "AttnDownBlock2D"
+            up[0] = "AttnUpBlock2D"
+        return UNet2DModel(
+            sample_size=None,
+            in_channels=3 * cfg.latent_channels,
+            out_channels=cfg.latent_channels,
+            block_out_channels=cfg.block_out_channels,
+            layers_per_block=cfg.layers_per_block,
+            down_block_types=tuple(down),
+            up_block_types=tuple(up),
+            add_attention=cfg.attention,
+            attention_head_dim=cfg.attention_head_dim,
+            norm_num_groups=cfg.norm_num_groups,
+            num_class_embeds=cfg.num_action_ids,
+            dropout=cfg.dropout,
+            time_embedding_type="positional",
+            flip_sin_to_cos=True,
+            freq_shift=0,
+        )
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.parameters()).dtype
+
+    def check_latent(self, z: torch.Tensor, name: str = "latent") -> None:
+        """Raise :class:`ConfigError` unless ``z`` is (B, C, h, w) with h, w divisible."""
+        cfg = self.config
+        if z.ndim != 4 or z.shape[1] != cfg.latent_channels:
+            raise ConfigError(
+                f"{name} must be (B, {cfg.latent_channels}, h, w), got {tuple(z.shape)}"
+            )
+        f = cfg.downsample_factor
+        if z.shape[2] % f or z.shape[3] % f:
+            raise ConfigError(
+                f"{name} sides {tuple(z.shape[2:])} must be divisible by {f} (the U-Net has "
+                f"{len(cfg.block_out_channels)} levels); choose a frame size accordingly"
+            )
+
+    def forward(
+        self,
+        z_t: torch.Tensor,
+        t: torch.Tensor | float,
+        z_cur: torch.Tensor,
+        diff: torch.Tensor | None,
+        action_ids: torch.Tensor,
+    ) -> torch.Tensor:
+        """Velocity at time ``t``.
+
+        Args:
+            z_t: (B, C, h, w) point on the path.
+            t: flow time in [0, 1], a float, a 0-d tensor or a (B,) tensor.
+            z_cur: (B, C, h, w) latent of the current (corrupted/augmented) frame.
+            diff: (B, C, h, w) temporal condition (previous corrupted minus previous clean or
+                decorrupted latent), or None for condition c1 (zeros).
+            action_ids: (B,) long tensor of action embedding ids (0 = none).
+
+        Returns:
+            (B, C, h, w) velocity.
+        """
+        self.check_latent(z_t, "z_t")
+        if z_cur.shape != z_t.shape:
+            raise ConfigError(f"z_cur {tuple(z_cur.shape)} must match z_t {tuple(z_t.shape)}")
+        if diff is None:
+            diff = torch.zeros_like(z_t)
+        elif diff.shape != z_t.shape:
+            raise ConfigError(f"diff {tuple(diff.shape)} must match z_t {tuple(z_t.shape)}")
+        b = z_t.shape[0]
+        action_ids = torch.as_tensor(action_ids, device=z_t.device).long().reshape(-1)
+        if action_ids.shape[0] != b:
+            raise ConfigError(f"need {b} action ids, got {action_ids.shape[0]}")
+        if action_ids.numel() and (
+            int(action_ids.min()) < 0 or int(action_ids.max()) >= self.config.num_action_ids
+        ):
+            raise ConfigError(
+                f"action ids must lie in 0..{self.config.num_action_ids - 1}, "
+                f"got {action_ids.tolist()}"
+            )
+        t = torch.as_tensor(t, device=z_t.device, dtype=torch.float32).reshape(-1)
+        if t.shape[0] == 1:
+            t = t.expand(b)
+        if t.shape[0] != b:
+            raise ConfigError(f"t must be a scalar or have {b} entries, got {t.shape[0]}")
+        x = torch.cat([z_t, z_cur.to(z_t.dtype), diff.to(z_t.dtype)], dim=1)
+        out = self.unet(x, t * self.config.time_scale, class_labels=action_ids).sample
+        return out
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of parameters of ``module``."""
+    return sum(p.numel() for p in module.parameters())

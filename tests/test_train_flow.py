@@ -1,0 +1,160 @@
+"""train-flow: the loss falls, held-out noisy latents get closer to clean, resume is exact."""
+
+import numpy as np
+import torch
+
+from flowdec.actions import AtomicAction as A
+from flowdec.codec import CodecConfig, LatentCodec
+from flowdec.conditions import Condition
+from flowdec.data import FramePair
+from flowdec.filter import FlowDec
+from flowdec.training import train_flow
+from flowdec.training.train_flow import FlowTrainConfig, encode_pairs, train, train_step_loss
+from flowdec.velocity import VelocityNetConfig
+
+NET = VelocityNetConfig(
+    latent_channels=4, block_out_channels=(16, 32), norm_num_groups=8, attention=False
+)
+
+
+def codec() -> LatentCodec:
+    cfg = CodecConfig(
+        frame_size=16,
+        block_out_channels=(8, 16),
+        latent_channels=4,
+        norm_num_groups=8,
+        scaling_factor=4.0,
+    )
+    return LatentCodec.from_config(cfg, seed=0)
+
+
+def pairs(n=96, seed=0):
+    """Flat-colour 16x16 frames: a family a tiny model learns in seconds."""
+    rng = np.random.default_rng(seed)
+    colours = rng.integers(0, 256, size=(n + 1, 1, 1, 3), dtype=np.uint8)
+    frames = np.ascontiguousarray(np.broadcast_to(colours, (n + 1, 16, 16, 3)))
+    acts = [A.FORWARD_25, A.TURN_LEFT_15, A.TURN_RIGHT_15]
+    return [FramePair(acts[i % 3], frames[i + 1], frames[i]) for i in range(n)]
+
+
+def noise(cur, prev, gen):
+    """Stand-in training corruption on [0, 1] tensors: Gaussian noise, one std per pair."""
+    s = 0.1 + 0.1 * torch.rand(cur.shape[0], 1, 1, 1, generator=gen)
+    return (
+        (cur + s * torch.randn(cur.shape, generator=gen)).clamp(0, 1),
+        (prev + s * torch.randn(prev.shape, generator=gen)).clamp(0, 1),
+    )
+
+
+def test_loss_falls_and_held_out_noisy_latents_get_closer(tmp_path):
+    torch.set_num_threads(1)
+    c = codec()
+    data = encode_pairs(pairs(), c, noise, aug_variants=2, progress=False)
+    cfg = FlowTrainConfig(
+        steps=200,
+        batch_size=16,
+        lr=3e-3,
+        lr_min=3e-4,
+        warmup_steps=10,
+        ema_decay=0,
+        val_pairs=16,
+        checkpoint_every=200,
+        rollout_steps=2,
+        aug_variants=2,
+    )
+    result = train(c, data, tmp_path, cfg, NET, noise, progress=False)
+    first, last = np.mean(result.losses[:10]), np.mean(result.losses[-20:])
+    assert last < 0.6 * first, (first, last)
+    val = result.val
+    assert val["val_mse_c1"] < 0.85 * val["val_mse_input"], val
+    # the output folder is a complete FlowDec model with a model card
+    fd = FlowDec.from_pretrained(tmp_path)
+    assert fd.centroids.count(A.FORWARD_25) == 32
+    card = (tmp_path / "README.md").read_text()
+    assert "steps: 200" in card and "wall time" in card
+
+
+def test_resume_continues_exactly(tmp_path):
+    c = codec()
+    data = encode_pairs(pairs(24), c, noise, aug_variants=1, progress=False)
+    kw = dict(
+        batch_size=8,
+        lr=1e-3,
+        warmup_steps=1,
+        val_pairs=0,
+        rollout_steps=1,
+        aug_variants=1,
+        ema_decay=0.9,
+    )
+    full = train(
+        c,
+        data,
+        tmp_path / "full",
+        FlowTrainConfig(steps=4, checkpoint_every=4, **kw),
+        NET,
+        noise,
+        progress=False,
+    )
+    # a run stopped at step 2, then resumed to step 4
+    train(
+        c,
+        data,
+        tmp_path / "part",
+        FlowTrainConfig(steps=2, checkpoint_every=2, **kw),
+        NET,
+        noise,
+        progress=False,
+    )
+    resumed = train(
+        c,
+        data,
+        tmp_path / "part",
+        FlowTrainConfig(steps=4, checkpoint_every=2, **kw),
+        NET,
+        noise,
+        resume=True,
+        progress=False,
+    )
+    assert resumed.losses == full.losses
+    a = FlowDec.from_pretrained(tmp_path / "full").net.state_dict()
+    b = FlowDec.from_pretrained(tmp_path / "part").net.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "part" / "train_state" / "optimizer.safetensors").is_file()
+
+
+class Recorder(torch.nn.Module):
+    """Velocity stub that records the z_cur of every call (grad or not)."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(()))
+        self.seen = []
+
+    def forward(self, z_t, t, z_cur, diff, action_ids):
+        self.seen.append((torch.is_grad_enabled(), z_cur.detach().clone()))
+        return self.w * z_t
+
+
+def test_c3_decorrupts_the_previous_augmented_frame(monkeypatch):
+    b = 6
+    z1, z_prev_gt = torch.zeros(b, 4, 8, 8), torch.ones(b, 4, 8, 8)
+    z_cur_aug, z_prev_aug = torch.full((b, 4, 8, 8), 2.0), torch.full((b, 4, 8, 8), 3.0)
+    kinds = torch.tensor([3, 3, 1, 2, 3, 2])
+    monkeypatch.setattr(train_flow, "sample_conditions", lambda n, p, g: kinds)
+    net = Recorder()
+    cfg = FlowTrainConfig(rollout_steps=2)
+    loss, counts = train_step_loss(
+        net,
+        z1,
+        z_prev_gt,
+        z_cur_aug,
+        z_prev_aug,
+        torch.full((b,), 2),
+        1.0,
+        torch.Generator().manual_seed(0),
+        cfg,
+    )
+    rollout = [z for grad, z in net.seen if not grad]
+    assert len(rollout) == 2 and all(z.shape[0] == 3 and torch.all(z == 3.0) for z in rollout)
+    assert counts == {"c1": 1, "c2": 2, "c3": 3}
+    assert int((kinds == Condition.C3).sum()) == 3 and loss.requires_grad

@@ -1,0 +1,93 @@
+"""The velocity network: shapes, conditioning inputs, time scaling, typed errors."""
+
+import pytest
+import torch
+
+from flowdec.actions import NUM_IDS
+from flowdec.errors import ConfigError
+from flowdec.velocity import VelocityNet, VelocityNetConfig, count_parameters
+
+
+def tiny(**kw) -> VelocityNet:
+    cfg = dict(
+        latent_channels=4, block_out_channels=(16, 32), norm_num_groups=8, attention_head_dim=8
+    )
+    cfg.update(kw)
+    return VelocityNet(VelocityNetConfig(**cfg), seed=0).eval()
+
+
+def inputs(b=2, c=4, s=8):
+    g = torch.Generator().manual_seed(0)
+    return [torch.randn(b, c, s, s, generator=g) for _ in range(3)]
+
+
+def test_shapes_and_input_channels():
+    net = tiny()
+    z_t, z_cur, diff = inputs()
+    v = net(z_t, torch.tensor([0.1, 0.9]), z_cur, diff, torch.tensor([0, 3]))
+    assert v.shape == z_t.shape
+    assert net.unet.config.in_channels == 12 and net.unet.config.out_channels == 4
+    assert net.unet.class_embedding.num_embeddings == NUM_IDS
+    assert count_parameters(net) > 0
+
+
+def test_conditioning_inputs_change_the_output():
+    net = tiny()
+    z_t, z_cur, diff = inputs()
+    ids = torch.tensor([1, 2])
+    with torch.no_grad():
+        base = net(z_t, 0.5, z_cur, diff, ids)
+        assert not torch.allclose(base, net(z_t, 0.5, z_cur, diff, torch.tensor([3, 4])))
+        assert not torch.allclose(base, net(z_t, 0.3, z_cur, diff, ids))
+        assert not torch.allclose(base, net(z_t, 0.5, z_cur + 1, diff, ids))
+        assert not torch.allclose(base, net(z_t, 0.5, z_cur, diff + 1, ids))
+        # diff None is condition c1: zeros
+        assert torch.allclose(
+            net(z_t, 0.5, z_cur, None, ids), net(z_t, 0.5, z_cur, torch.zeros_like(diff), ids)
+        )
+
+
+def test_time_is_scaled_before_the_sinusoidal_embedding():
+    net = tiny(time_scale=1000.0)
+    z_t, z_cur, diff = inputs(b=1)
+    ids = torch.tensor([2])
+    with torch.no_grad():
+        ours = net(z_t, 0.25, z_cur, diff, ids)
+        direct = net.unet(torch.cat([z_t, z_cur, diff], 1), torch.tensor([250.0]), class_labels=ids)
+    assert torch.allclose(ours, direct.sample, atol=1e-6)
+
+
+def test_seeded_init_is_reproducible_and_leaves_global_rng():
+    state = torch.random.get_rng_state()
+    a, b = tiny(), tiny()
+    assert torch.equal(torch.random.get_rng_state(), state)
+    for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.equal(pa, pb)
+
+
+def test_bad_inputs_raise_config_error():
+    net = tiny()
+    z_t, z_cur, diff = inputs()
+    ids = torch.tensor([0, 1])
+    with pytest.raises(ConfigError):
+        net(z_t[:, :3], 0.5, z_cur[:, :3], None, ids)  # wrong channels
+    with pytest.raises(ConfigError):
+        net(torch.randn(2, 4, 7, 7), 0.5, torch.randn(2, 4, 7, 7), None, ids)  # not divisible
+    with pytest.raises(ConfigError):
+        net(z_t, 0.5, z_cur, None, torch.tensor([0, NUM_IDS]))  # id out of range
+    with pytest.raises(ConfigError):
+        net(z_t, torch.tensor([0.1, 0.2, 0.3]), z_cur, None, ids)  # t length
+    with pytest.raises(ConfigError):
+        net(z_t, 0.5, z_cur[:1], None, ids)
+
+
+def test_config_round_trip_and_validation():
+    cfg = VelocityNetConfig(latent_channels=8, block_out_channels=(32, 64))
+    assert VelocityNetConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.downsample_factor == 2
+    with pytest.raises(ConfigError):
+        VelocityNetConfig.from_dict({**cfg.to_dict(), "bogus": 1})
+    with pytest.raises(ConfigError):
+        VelocityNetConfig(block_out_channels=(20, 40), norm_num_groups=16)
+    with pytest.raises(ConfigError):
+        VelocityNetConfig(time_scale=0)
