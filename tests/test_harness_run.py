@@ -30,7 +30,7 @@ def fake_config(**changes) -> EvalConfig:
         episode_source="test_harness_fakes:fake_episodes",
         env="test_harness_fakes:FakeEnv",
         frame_size=16,
-        warp_error=False,
+        warp_error=True,
     )
     base.update(changes)
     return EvalConfig(**base)
@@ -155,6 +155,15 @@ def test_records_hold_seeds_metrics_counts_and_latency(tmp_path):
     assert len({next(iter(s)) for s in seeds.values()}) == len(seeds)
     # the fake agent flags some outputs as unparsable; the harness counts them
     assert sum(r["unparsable"] for r in records) > 0
+    # warp error of what the agent saw: noise makes consecutive frames inconsistent
+    warp = {
+        c: np.mean([r["warp_error"] for r in records if r["corruption"] == c])
+        for c in cfg.corruptions
+    }
+    assert all(
+        r["warp_pairs"] + r["warp_pairs_without_overlap"] == r["frames"] - 1 for r in records
+    )
+    assert warp["gaussian_noise"] > 2 * warp["clean"]
     saved = [r for r in records if r.get("frames_file")]
     assert {r["episode_id"] for r in saved} == {"100"}
     with np.load(tmp_path / saved[0]["frames_file"]) as z:

@@ -166,7 +166,7 @@ class EvalConfig:
 
 
 def smoke_config(base: EvalConfig | None = None) -> EvalConfig:
-    """A run of a minute or two: 2 episodes, 2 corruptions, small frames, a short step cap."""
+    """A run of a minute or two: 2 episodes, 2 corruptions, 64 px frames, a 120-step cap."""
     base = base or EvalConfig()
     corruptions = tuple(c for c in base.corruptions if c != CLEAN)[:1]
     return base.replace(
@@ -176,5 +176,5 @@ def smoke_config(base: EvalConfig | None = None) -> EvalConfig:
         severities=base.severities[:1] or (3,),
         seeds=base.seeds[:1],
         frame_size=min(base.frame_size, 64),
-        max_steps=min(base.max_steps or 40, 40),
+        max_steps=min(base.max_steps or 120, 120),
     )

@@ -169,11 +169,12 @@ def _action_from(out: Any, turn_unit: int, unit: Unit) -> AtomicAction:
 def _warp_pair(
     prev_seen: np.ndarray, cur_seen: np.ndarray, prev_obs: dict, cur_obs: dict, K: np.ndarray
 ) -> float:
-    """Warp error between two consecutive frames the agent saw, with the clean frames' flow."""
+    """Warp error between two consecutive frames the agent saw, with the exact flow of the clean
+    frames from depth and pose (occlusions masked); NaN when no pixel can be compared."""
     from evaluation import warp
 
     flow, mask = warp.flow_from_depth_pose(
-        prev_obs["depth"], cur_obs["depth"], prev_obs["pose"], cur_obs["pose"], K
+        prev_obs["depth"], prev_obs["pose"], cur_obs["pose"], K, depth_cur=cur_obs["depth"]
     )
     return float(warp.warp_error(prev_seen, cur_seen, flow, mask))
 
@@ -247,6 +248,7 @@ def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str
     agent_stats = ComponentStats()
     unparsable = 0
     warp_values: list[float] = []
+    warp_empty = 0
     K = np.asarray(env.intrinsics, dtype=np.float64) if config.warp_error else None
     prev_obs: dict | None = None
     prev_seen: np.ndarray | None = None
@@ -282,7 +284,11 @@ def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str
         action = _action_from(out, config.turn_unit, unit)
         actions.append(action.habitat_id)
         if K is not None and prev_obs is not None:
-            warp_values.append(_warp_pair(prev_seen, seen, prev_obs, obs, K))
+            value = _warp_pair(prev_seen, seen, prev_obs, obs, K)
+            if math.isfinite(value):
+                warp_values.append(value)
+            else:
+                warp_empty += 1  # no pixel in common (e.g. facing a wall): nothing to compare
         if save_frames:
             kept["clean"].append(obs["rgb"].copy())
             kept["corrupted"].append(np.asarray(rgb).copy())
@@ -317,6 +323,7 @@ def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str
         "decorruptor_failures": probed.failures if probed else 0,
         "warp_error": (float(np.mean(warp_values)) if warp_values else None),
         "warp_pairs": len(warp_values),
+        "warp_pairs_without_overlap": warp_empty,
         "actions": actions,
         "path": path,
         "reference_path": [[round(float(c), 4) for c in p] for p in episode.reference_path],

@@ -74,11 +74,13 @@ def run_units(
     progress: bool = True,
     position: int = 0,
     context: RunContext | None = None,
+    episodes: list[Any] | None = None,
 ) -> int:
     """Worker entry point: run the given units (by key) and append each record as it finishes.
 
-    ``context`` reuses an in-process env, agent and decorruptors (one worker only)."""
-    ctx = context or RunContext(config)
+    ``context`` reuses an in-process env, agent and decorruptors (one worker only); ``episodes``
+    saves a worker from loading (or generating) the episode list again."""
+    ctx = context or RunContext(config, episodes=episodes)
     ctx.run_dir = Path(run_dir)
     ctx.setup()
     wanted = set(unit_keys)
@@ -97,7 +99,9 @@ def run_units(
     return len(units)
 
 
-def _run_ray(config: EvalConfig, run_dir: Path, shards: list[list[Unit]], tag: str) -> int:
+def _run_ray(
+    config: EvalConfig, run_dir: Path, shards: list[list[Unit]], tag: str, eps: list[Any]
+) -> int:
     try:
         import ray
     except ImportError as err:
@@ -106,7 +110,7 @@ def _run_ray(config: EvalConfig, run_dir: Path, shards: list[list[Unit]], tag: s
         ray.init(address=os.environ.get("RAY_ADDRESS") or None)
     remote = ray.remote(run_units)
     futures = [
-        remote.remote(config, run_dir, [u.key for u in shard], f"{tag}-{i}", False)
+        remote.remote(config, run_dir, [u.key for u in shard], f"{tag}-{i}", False, 0, None, eps)
         for i, shard in enumerate(shards)
         if shard
     ]
@@ -147,7 +151,7 @@ def run_eval(
     if not todo:
         ran = 0
     elif use_ray:
-        ran = _run_ray(config, run_dir, shard_units(todo, max(1, workers)), tag)
+        ran = _run_ray(config, run_dir, shard_units(todo, max(1, workers)), tag, episodes)
     elif workers <= 1:
         keys = [u.key for u in todo]
         ran = run_units(config, run_dir, keys, f"{tag}-0", progress, context=context)
@@ -162,7 +166,15 @@ def run_eval(
             with ProcessPoolExecutor(len(shards), mp_context=get_context("spawn")) as pool:
                 futures = [
                     pool.submit(
-                        run_units, config, run_dir, [u.key for u in s], f"{tag}-{i}", progress, i
+                        run_units,
+                        config,
+                        run_dir,
+                        [u.key for u in s],
+                        f"{tag}-{i}",
+                        progress,
+                        i,
+                        None,
+                        episodes,
                     )
                     for i, s in enumerate(shards)
                 ]

@@ -1,0 +1,209 @@
+"""``flowdec demo``: the README's main command, a short wrapped-vs-unwrapped evaluation.
+
+On the embedded default world (MiniWorld houses, val_unseen split): a handful of episodes, a few
+corruptions at severity 3 plus clean, the unwrapped agent against FlowDec (and non-local means),
+on 2 CPU cores in a few minutes; then the table and where the report is.
+
+It uses what this checkout has, and says what it fell back to, never faking a result:
+
+- agent: the shipped LM agent (``policies/pretrained/lm-agent``); without it the privileged
+  oracle text agent (which ignores the pixels, so corruptions cannot change its success rate:
+  the table then shows the pipeline, warp error and cost, not robustness); without that, the
+  random text agent.
+- decorruptors: FlowDec's shipped weights (``flowdec/pretrained/...``) when they load; the
+  classical non-local means baseline always.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from evaluation.harness.config import CLEAN, UNWRAPPED, EvalConfig
+from flowdec.errors import ConfigError, FlowDecError
+
+DEMO_CORRUPTIONS: tuple[str, ...] = (CLEAN, "gaussian_noise", "fog", "contrast")
+DEMO_EPISODES = 5
+DEMO_MAX_STEPS = 200
+#: Decorruptors the demo tries, in order; missing ones are reported and skipped.
+DEMO_DECORRUPTORS: tuple[str, ...] = ("flowdec", "nlm")
+#: Agents the demo tries, best first.
+DEMO_AGENTS: tuple[str, ...] = ("lm-agent", "oracle-text", "random-text")
+AGENT_NOTES = {
+    "oracle-text": "the privileged oracle text agent reads the env, not the pixels: corruptions "
+    "cannot change its success rate, so this run shows the pipeline, warp error and latency, "
+    "not robustness",
+    "random-text": "the random text agent ignores the pixels: success rates here are a floor, "
+    "not a robustness measurement",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="runs/demo", help="parent folder of demo runs")
+    parser.add_argument("--episodes", type=int, default=DEMO_EPISODES)
+    parser.add_argument("--corruptions", default=",".join(DEMO_CORRUPTIONS))
+    parser.add_argument("--agent", help="force an agent (registered name or pkg.mod:factory)")
+    parser.add_argument("--decorruptors", help="force the wrapped arms (comma list)")
+    parser.add_argument("--frame-size", type=int, default=128)
+    parser.add_argument("--max-steps", type=int, default=DEMO_MAX_STEPS)
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def say(text: str) -> None:
+    print(f"flowdec demo: {text}", flush=True)
+
+
+def choose_agent(base: EvalConfig, forced: str | None) -> tuple[EvalConfig, list[str]]:
+    """The first agent that builds (and the turn unit its checkpoint uses); notes on fallbacks."""
+    from evaluation.harness.agents import build_agent
+    from evaluation.harness.components import build_env
+
+    notes: list[str] = []
+    env = None
+    try:
+        for name in [forced] if forced else list(DEMO_AGENTS):
+            for unit in (base.turn_unit, 30 if base.turn_unit == 15 else 15):
+                cfg = base.replace(agent=name, turn_unit=unit)
+                try:
+                    if env is None or env.turn_unit != unit:
+                        env = build_env(cfg)
+                    build_agent(name, env, unit, 0, {})
+                except (FlowDecError, ImportError, OSError) as err:
+                    reason = str(err).splitlines()[0]
+                    if "turn" in reason and unit == base.turn_unit:
+                        continue  # the checkpoint turns by the other unit
+                    notes.append(f"agent {name!r} is not available here ({reason})")
+                    break
+                if name in AGENT_NOTES:
+                    notes.append(f"using {name!r}: {AGENT_NOTES[name]}")
+                return cfg, notes
+    finally:
+        if env is not None:
+            env.close()
+    raise ConfigError("no agent could be built: " + "; ".join(notes))
+
+
+def choose_decorruptors(base: EvalConfig, forced: str | None) -> tuple[list[str], list[str]]:
+    from evaluation.harness.components import decorruptor_available
+
+    names = [n.strip() for n in forced.split(",")] if forced else list(DEMO_DECORRUPTORS)
+    chosen, notes = [], []
+    for name in names:
+        if name == UNWRAPPED:
+            continue
+        ok, why = decorruptor_available(name, base)
+        if ok:
+            chosen.append(name)
+        else:
+            notes.append(f"decorruptor {name!r} is not available, skipped ({why.splitlines()[0]})")
+    if "flowdec" not in chosen and not forced:
+        notes.append(
+            "FlowDec's trained weights are missing: this demo compares the classical "
+            "baseline(s) only; train them (flowdec train-codec / train-flow / centroids) "
+            "or put a checkpoint in flowdec/pretrained/"
+        )
+    return chosen, notes
+
+
+def demo_config(args: argparse.Namespace) -> tuple[EvalConfig, list[str]]:
+    corruptions = tuple(c.strip() for c in args.corruptions.split(",") if c.strip())
+    base = EvalConfig(
+        agent="oracle-text",
+        decorruptors=(UNWRAPPED,),
+        corruptions=corruptions,
+        severities=(3,),
+        split="val_unseen",
+        num_episodes=args.episodes,
+        clean_num_episodes=args.episodes,
+        frame_size=args.frame_size,
+        max_steps=args.max_steps,
+    )
+    cfg, notes = choose_agent(base, args.agent)
+    decs, more = choose_decorruptors(cfg, args.decorruptors)
+    return cfg.replace(decorruptors=(UNWRAPPED, *decs)), notes + more
+
+
+def run_dir_for(parent: Path, config: EvalConfig) -> Path:
+    """One folder per demo configuration, so a rerun resumes and a new fallback starts afresh."""
+    digest = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()
+    return parent / f"{config.agent}-{digest[:8]}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from evaluation.harness.estimate import estimate_run
+    from evaluation.harness.report import (
+        headline_table,
+        load_report_data,
+        table_clean,
+        table_latency,
+        table_warp,
+        write_report,
+    )
+    from evaluation.harness.runner import RunContext
+    from evaluation.harness.shard import run_eval
+    from evaluation.harness.units import plan_units
+
+    start = time.perf_counter()
+    try:
+        say("checking what this checkout has (agent checkpoint, FlowDec weights) ...")
+        config, notes = demo_config(args)
+        for note in notes:
+            say("NOTE: " + note)
+        out = run_dir_for(Path(args.out), config)
+        episodes_n = config.num_episodes
+        say(
+            f"agent {config.agent!r}; arms: {', '.join(config.decorruptors)}; corruptions: "
+            f"{', '.join(config.corruptions)} (severity 3); {episodes_n} val_unseen episodes, "
+            f"{config.frame_size} px, step cap {config.max_steps}; {args.workers} worker(s)."
+        )
+        ctx = RunContext(config)
+        try:
+            ctx.setup()
+            units = plan_units(config, ctx.episodes)
+            say(estimate_run(config, units, ctx, workers=args.workers).describe())
+            summary = run_eval(
+                config, out, workers=args.workers, progress=not args.no_progress, context=ctx
+            )
+        finally:
+            ctx.close()
+        report = write_report(out)
+        data = load_report_data(out)
+    except FlowDecError as err:
+        print(f"flowdec demo: error: {err}", file=sys.stderr)
+        return 2
+    print()
+    print("Success rate and SPL (%, 95% interval) per method and corruption:")
+    print(headline_table(out))
+    print()
+    print("Clean frames:")
+    print(table_clean(data))
+    print()
+    print("Warp error of the frames the agent saw:")
+    print(table_warp(data))
+    print()
+    print("Latency per frame:")
+    print(table_latency(data))
+    print()
+    for note in notes:
+        say("NOTE: " + note)
+    say(
+        f"{summary.ran} episode(s) run, {summary.skipped} reused, in "
+        f"{time.perf_counter() - start:.0f} s. Full report: {report}"
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="flowdec demo", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
