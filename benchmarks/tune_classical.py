@@ -4,7 +4,8 @@ Frames: random walks in stock MiniWorld envs (ThreeRooms, Maze) rendered headles
 every 4th frame is kept. The first half of the frames (env seeds 0-1) picks the parameters by
 mean PSNR under ``gaussian_noise`` severity 3, the second half (env seeds 2-3) reports them.
 
-Run: ``nice -n 10 .venv/bin/python benchmarks/tune_classical.py`` (about 2 minutes on 2 cores).
+Run: ``nice -n 10 .venv/bin/python benchmarks/tune_classical.py`` (about 2 minutes on 2 cores);
+``--report-all`` skips tuning and prints the defaults' PSNR on every corruption.
 
 Measured (2-core CPU, 32 tuning + 32 test frames, gaussian_noise severity 3; noisy input 15.21 dB
 tune / 15.10 dB test):
@@ -70,11 +71,40 @@ def mean_psnr(decorruptor, pairs) -> float:
     return float(np.mean([psnr(decorruptor.decorrupt(noisy), clean) for clean, noisy in pairs]))
 
 
+def report_all(frames: list[np.ndarray], severity: int) -> None:
+    """Mean PSNR (dB) of the corrupted input and of each default baseline, per corruption."""
+    from evaluation.corruptions import PAPER_CORRUPTIONS
+
+    decs = {
+        "nlm": NLMDecorruptor(),
+        "bilateral": BilateralDecorruptor(),
+        "median": MedianDecorruptor(),
+    }
+    print(f"{len(frames)} frames, severity {severity}")
+    print(f"{'corruption':18s} {'input':>7s} " + " ".join(f"{n:>9s}" for n in decs))
+    print(
+        f"{'clean':18s} {'inf':>7s} "
+        + " ".join(
+            f"{np.mean([psnr(d.decorrupt(f), f) for f in frames]):9.2f}" for d in decs.values()
+        )
+    )
+    for name in tqdm(PAPER_CORRUPTIONS, desc="corruptions", leave=False):
+        pairs = [(f, corrupt(f, name, severity, seed=i)) for i, f in enumerate(frames)]
+        row = [np.mean([psnr(n, c) for c, n in pairs])]
+        row += [mean_psnr(d, pairs) for d in decs.values()]
+        tqdm.write(f"{name:18s} {row[0]:7.2f} " + " ".join(f"{v:9.2f}" for v in row[1:]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--per-env", type=int, default=8, help="frames per env and seed")
     parser.add_argument("--corruption", default="gaussian_noise")
     parser.add_argument("--severity", type=int, default=3)
+    parser.add_argument(
+        "--report-all",
+        action="store_true",
+        help="skip tuning; PSNR of the default baselines on every corruption (test frames)",
+    )
     args = parser.parse_args()
     import cv2
 
@@ -86,6 +116,9 @@ def main() -> None:
             for i, f in enumerate(frames)
         ]
 
+    if args.report_all:
+        report_all(miniworld_frames([2, 3], args.per_env), args.severity)
+        return
     tune = noisy_pairs(miniworld_frames([0, 1], args.per_env), 0)
     test = noisy_pairs(miniworld_frames([2, 3], args.per_env), 10_000)
     print(f"{len(tune)} tuning and {len(test)} test frames, {args.corruption} s{args.severity}")

@@ -20,6 +20,11 @@ Conventions: pixel (u, v) is column u, row v, with integer coordinates at pixel 
 are 4x4 camera-to-world matrices in the OpenCV camera convention (x right, y down, z forward).
 A flow is an HxWx2 float32 array ``(du, dv)`` on the *previous* frame's grid: the point seen at
 pixel x of the previous frame is seen at x + F(x) in the current frame.
+
+Scale, measured on the embedded world (2 val_unseen oracle episodes, 80 frame pairs, 128x128,
+exact flow): clean frames 0.0007; raw corrupted frames at severity 3 / 5: gaussian_noise 0.13 /
+0.40, shot_noise 0.16 / 0.47, snow 0.047 / 0.030, fog 0.091 / 0.106, jpeg 0.003 / 0.006,
+contrast 0.002 / 0.003 (the paper's unwrapped NaVid: 0.47, 0.52, 0.12, 0.28, 0.09, 0.03).
 """
 
 from __future__ import annotations
