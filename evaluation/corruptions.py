@@ -481,8 +481,17 @@ class TimeVaryingCorruption:
 
     @classmethod
     def from_list(cls, items: Iterable[Sequence[Any]], seed: int = 0) -> TimeVaryingCorruption:
-        """From ``[(start_step, name, severity), ...]`` (e.g. read from JSON)."""
-        return cls(tuple(Segment(int(s), str(n), int(v)) for s, n, v in items), seed)
+        """From ``[(start_step, name, severity), ...]`` (e.g. read from JSON); a clean segment may
+        be written ``(start_step, "clean")``."""
+        segments = []
+        for item in items:
+            if len(item) == 2 and item[1] == CLEAN:
+                item = (*item, 1)
+            if len(item) != 3:
+                raise ConfigError(f"a segment is (start_step, name, severity), got {item!r}")
+            start, name, severity = item
+            segments.append(Segment(int(start), str(name), int(severity)))
+        return cls(tuple(segments), seed)
 
     def to_list(self) -> list[list[Any]]:
         """``[[start_step, name, severity], ...]``, the inverse of :meth:`from_list`."""

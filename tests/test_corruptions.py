@@ -173,6 +173,7 @@ def test_time_varying_schedule():
     # before the first segment the frame is clean
     late = TimeVaryingCorruption.from_list([(4, "contrast", 3)])
     assert np.array_equal(late(frame, 0), frame) and not np.array_equal(late(frame, 4), frame)
+    assert TimeVaryingCorruption.from_list([(0, "clean"), (2, "fog", 1)]).at(0) is None
     const = TimeVaryingCorruption.constant("snow", 4, seed=1)
     assert const.at(0) == Segment(0, "snow", 4)
 
@@ -190,3 +191,5 @@ def test_time_varying_schedule_errors():
         TimeVaryingCorruption.from_list([(-1, "fog", 1)])
     with pytest.raises(ConfigError):
         TimeVaryingCorruption.constant("fog", 1).at(-1)
+    with pytest.raises(ConfigError):
+        TimeVaryingCorruption.from_list([(0, "fog")])
