@@ -16,8 +16,9 @@ together. Per frame (and per stream, in :meth:`FlowDec.decorrupt_batch`):
 6. decode. The episode state keeps ``z_prev_cor`` and ``z_prev_dec`` = the latent that was output
    (after fusion), cleared by :meth:`FlowDec.reset`.
 
-An action without centroid data (e.g. STOP, rarely seen in training pairs) cannot be checked: the
-frame gets z_dec and its stats say why. Each call records a :class:`FrameStats`.
+An action without centroid data (e.g. STOP, rarely seen in training pairs), or a frame size whose
+latents differ from the centroids' shape, cannot be checked: the frame gets z_dec and its stats
+say why. Each call records a :class:`FrameStats`.
 """
 
 from __future__ import annotations
@@ -391,6 +392,12 @@ class FlowDec(Decorruptor):
                     continue
                 if not self.centroids.has(actions[i]):
                     notes[i] = f"no centroid for {actions[i].name}: c1 output kept"
+                    continue
+                if self.centroids.shape != tuple(z_cor.shape[1:]):
+                    notes[i] = (
+                        f"centroids are for latents {self.centroids.shape}, frame gives "
+                        f"{tuple(z_cor.shape[1:])}: c1 output kept"
+                    )
                     continue
                 diff = prev[i].z_prev_dec.to(torch.float32) - z_c1[i].to(torch.float32)
                 w[i] = float(self.centroids.distance(actions[i], diff))

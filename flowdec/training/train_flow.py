@@ -176,7 +176,7 @@ def default_corruptor(seed: int = 0) -> PairCorruptor:
     """D1's :class:`flowdec.augment.TrainingCorruptor` as a pair corruptor on [0, 1] tensors."""
     from flowdec.augment import TrainingCorruptor
 
-    corruptor = TrainingCorruptor()
+    corruptor = TrainingCorruptor(seed=seed)
 
     def corrupt_pair(cur: torch.Tensor, prev: torch.Tensor, gen: torch.Generator):
         return corruptor.corrupt_pair(cur, prev, gen)

@@ -1,0 +1,194 @@
+"""Restoration quality (PSNR) on frames of unseen scenes: FlowDec against simple references.
+
+For each (previous, current) clean pair of the unseen-scene collection (``data/pairs-val_unseen``,
+collected with ``flowdec collect --split val_unseen``), both frames are corrupted alike (same
+corruption and severity, independent seeds) and the current frame is restored by:
+
+- ``input``: the corrupted frame itself;
+- ``mean frame``: one constant frame, the mean of clean frames (training frames when
+  ``--train-data`` is given, else the evaluation frames themselves: a slightly optimistic
+  reference);
+- ``nlm``: OpenCV non-local means (``flowdec.baselines.classical``), with ``h = h_color`` tuned
+  per condition over ``--nlm-h`` on these very frames (an oracle tuning, the strongest NLM);
+- ``codec``: decode(encode(frame)), the codec's own reconstruction (the ceiling of any latent
+  decorruptor; on clean frames the target FlowDec must stay within 1 dB of);
+- ``flowdec-c1``: FlowDec with the c1 condition only;
+- ``flowdec``: full FlowDec on a two-frame episode (previous frame first, then the current one
+  with its action), so the centroid filter and c3 can act on the current frame.
+
+PSNR (dB, peak 255) against the clean current frame, mean over pairs. Corruptions come from
+``evaluation.corruptions`` (never used in training). Targets checked at the end: on clean frames
+FlowDec within 1 dB of the codec; under every corruption FlowDec above input, NLM and mean frame.
+
+Example::
+
+    .venv/bin/python benchmarks/quality.py --pairs 64 --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
+
+
+def psnr_batch(out: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Per-frame PSNR of (N, H, W, 3) uint8 arrays."""
+    mse = ((out.astype(np.float64) - ref.astype(np.float64)) ** 2).mean(axis=(1, 2, 3))
+    return 10 * np.log10(255.0**2 / np.maximum(mse, 1e-10))
+
+
+def load_pairs(directory: str, n: int, seed: int):
+    from evaluation.collect import iter_pairs
+
+    prev, cur, acts = [], [], []
+    for pair in iter_pairs(directory, seed=seed):
+        prev.append(pair.previous)
+        cur.append(pair.current)
+        acts.append(pair.action)
+        if len(acts) >= n:
+            break
+    if not acts:
+        raise SystemExit(f"no pairs in {directory}")
+    return np.stack(prev), np.stack(cur), acts
+
+
+def mean_frame(directory: str | None, fallback: np.ndarray, n: int = 512) -> np.ndarray:
+    if directory:
+        _, cur, _ = load_pairs(directory, n, seed=1)
+        fallback = cur
+    return np.clip(np.rint(fallback.astype(np.float64).mean(0)), 0, 255).astype(np.uint8)
+
+
+def corrupt_all(frames: np.ndarray, name: str, severity: int, seed: int) -> np.ndarray:
+    from evaluation.corruptions import corrupt
+
+    if name == "clean":
+        return frames.copy()
+    return np.stack([corrupt(f, name, severity, seed=seed + i) for i, f in enumerate(frames)])
+
+
+def run_flowdec(fd: FlowDec, prev: np.ndarray, cur: np.ndarray, acts, chunk: int, temporal: bool):
+    outs, c3, fused = [], 0, 0
+    fd.reset(seed=0)
+    for lo in range(0, len(cur), chunk):
+        ids = list(range(lo, min(lo + chunk, len(cur))))
+        if temporal:
+            fd.restore_batch(prev[ids], [None] * len(ids), ids)
+            r = fd.restore_batch(cur[ids], [acts[i] for i in ids], ids)
+            c3 += sum(s.c3_ran for s in r.stats)
+            fused += sum(s.fused for s in r.stats)
+        else:
+            r = fd.restore_batch(cur[ids], [None] * len(ids), ids)
+        outs.append(r.frames)
+    return np.concatenate(outs), c3, fused
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default=str(DEFAULT_MODEL_DIR))
+    p.add_argument("--data", default="data/pairs-val_unseen")
+    p.add_argument("--train-data", default=None, help="clean frames for the mean frame")
+    p.add_argument("--pairs", type=int, default=64)
+    p.add_argument("--corruptions", nargs="+", default=["gaussian_noise", "fog", "snow"])
+    p.add_argument("--severity", type=int, default=3)
+    p.add_argument("--steps", type=int, default=None, help="Euler steps (default: the model's)")
+    p.add_argument("--nlm-h", type=float, nargs="+", default=[3.0, 6.0, 10.0, 15.0, 25.0])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--chunk", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    from flowdec.baselines.classical import NLMDecorruptor
+
+    overrides = {} if args.steps is None else {"steps": args.steps}
+    full = FlowDec.from_pretrained(args.model, **overrides)
+    c1 = FlowDec.from_pretrained(args.model, temporal_filter=False, **overrides)
+    prev, cur, acts = load_pairs(args.data, args.pairs, args.seed)
+    mean = mean_frame(args.train_data, cur)
+    t0 = time.time()
+    table: dict[str, dict[str, float]] = {}
+    extra: dict[str, dict] = {}
+    for cond in ["clean", *args.corruptions]:
+        cp = corrupt_all(prev, cond, args.severity, seed=10_000 + args.seed)
+        cc = corrupt_all(cur, cond, args.severity, seed=20_000 + args.seed)
+        row = {
+            "input": psnr_batch(cc, cur).mean(),
+            "mean frame": psnr_batch(np.broadcast_to(mean, cur.shape), cur).mean(),
+        }
+        best_h, best = None, -np.inf
+        for h in args.nlm_h:
+            nlm = NLMDecorruptor(h=h, h_color=h)
+            score = psnr_batch(np.stack([nlm.decorrupt(f) for f in cc]), cur).mean()
+            if score > best:
+                best_h, best = h, score
+        row["nlm"] = best
+        row["codec"] = psnr_batch(
+            np.concatenate(
+                [
+                    c1.decode(c1.encode(cc[i : i + args.chunk]))
+                    for i in range(0, len(cc), args.chunk)
+                ]
+            ),
+            cur,
+        ).mean()
+        out_c1, _, _ = run_flowdec(c1, cp, cc, acts, args.chunk, temporal=False)
+        row["flowdec-c1"] = psnr_batch(out_c1, cur).mean()
+        out_full, n3, nf = run_flowdec(full, cp, cc, acts, args.chunk, temporal=True)
+        row["flowdec"] = psnr_batch(out_full, cur).mean()
+        table[cond] = {k: round(float(v), 2) for k, v in row.items()}
+        extra[cond] = {"nlm_h": best_h, "c3_ran": n3, "fused": nf, "pairs": len(cur)}
+        print(f"{cond}: {table[cond]} {extra[cond]}", flush=True)
+
+    methods = list(next(iter(table.values())))
+    print(
+        f"\nPSNR (dB) on {len(cur)} pairs of {args.data}, severity {args.severity}, "
+        f"Euler steps {full.config.steps}, model {args.model} ({time.time() - t0:.0f} s)"
+    )
+    print(f"{'condition':<16}" + "".join(f"{m:>12}" for m in methods))
+    for cond, row in table.items():
+        print(f"{cond:<16}" + "".join(f"{row[m]:>12.2f}" for m in methods))
+    targets = {}
+    clean = table["clean"]
+    targets["clean: flowdec within 1 dB of codec"] = clean["flowdec"] >= clean["codec"] - 1.0
+    targets["clean: flowdec-c1 within 1 dB of codec"] = clean["flowdec-c1"] >= clean["codec"] - 1.0
+    for cond in args.corruptions:
+        r = table[cond]
+        targets[f"{cond}: flowdec > input, nlm, mean frame"] = r["flowdec"] > max(
+            r["input"], r["nlm"], r["mean frame"]
+        )
+    print("\ntargets:")
+    for k, v in targets.items():
+        print(f"  {'met   ' if v else 'MISSED'} {k}")
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "table": table,
+                    "extra": extra,
+                    "targets": {k: bool(v) for k, v in targets.items()},
+                    "pairs": len(cur),
+                    "data": args.data,
+                    "model": args.model,
+                    "steps": full.config.steps,
+                },
+                indent=2,
+            )
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
