@@ -34,6 +34,9 @@ DEMO_MAX_STEPS = 200
 DEMO_DECORRUPTORS: tuple[str, ...] = ("flowdec", "nlm")
 #: Agents the demo tries, best first.
 DEMO_AGENTS: tuple[str, ...] = ("lm-agent", "oracle-text", "random-text")
+#: The world the demo runs in (the embedded default).
+DEMO_ENV = "evaluation.world:VLNEnv"
+DEMO_EPISODE_SOURCE = "evaluation.world:episodes_for_split"
 AGENT_NOTES = {
     "oracle-text": "the privileged oracle text agent reads the env, not the pixels: corruptions "
     "cannot change its success rate, so this run shows the pipeline, warp error and latency, "
@@ -123,6 +126,8 @@ def demo_config(args: argparse.Namespace) -> tuple[EvalConfig, list[str]]:
         clean_num_episodes=args.episodes,
         frame_size=args.frame_size,
         max_steps=args.max_steps,
+        env=DEMO_ENV,
+        episode_source=DEMO_EPISODE_SOURCE,
     )
     cfg, notes = choose_agent(base, args.agent)
     decs, more = choose_decorruptors(cfg, args.decorruptors)

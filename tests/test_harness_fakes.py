@@ -189,3 +189,17 @@ def pytest_approx(x):
     import pytest
 
     return pytest.approx(x, abs=1e-9)
+
+
+def missing_agent(env, turn_unit: int = 15, seed: int = 0):
+    """An agent whose checkpoint is not there (for the demo's fallback)."""
+    from flowdec.errors import CheckpointError
+
+    raise CheckpointError("fake agent checkpoint /nowhere/model.safetensors does not exist")
+
+
+def missing_weights(device: str = "cpu"):
+    """A decorruptor whose weights are not there (for the demo's fallback)."""
+    from flowdec.errors import CheckpointError
+
+    raise CheckpointError("fake model folder /nowhere does not exist")

@@ -1,0 +1,81 @@
+"""`flowdec demo`: a smoke-sized run that falls back honestly when models are missing."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from evaluation import demo
+
+
+def run_demo(argv: list[str]) -> int:
+    return demo.main(argv)
+
+
+@pytest.fixture
+def fake_world(monkeypatch):
+    monkeypatch.setattr(demo, "DEMO_ENV", "test_harness_fakes:FakeEnv")
+    monkeypatch.setattr(demo, "DEMO_EPISODE_SOURCE", "test_harness_fakes:fake_episodes")
+    monkeypatch.setattr(
+        demo, "DEMO_AGENTS", ("test_harness_fakes:missing_agent", "test_harness_fakes:fake_agent")
+    )
+    monkeypatch.setattr(
+        demo,
+        "DEMO_DECORRUPTORS",
+        ("test_harness_fakes:missing_weights", "test_harness_fakes:Darken"),
+    )
+
+
+def test_demo_falls_back_and_says_so(fake_world, tmp_path, capsys):
+    argv = [
+        "--out",
+        str(tmp_path),
+        "--episodes",
+        "2",
+        "--corruptions",
+        "clean,fog",
+        "--frame-size",
+        "16",
+        "--workers",
+        "1",
+        "--no-progress",
+    ]
+    assert run_demo(argv) == 0
+    out = capsys.readouterr().out
+    assert "agent 'test_harness_fakes:missing_agent' is not available" in out
+    assert "decorruptor 'test_harness_fakes:missing_weights' is not available" in out
+    assert "FlowDec's trained weights are missing" in out
+    assert "| unwrapped | SR |" in out and "Darken" in out and "Recovery" in out
+    report = re.search(r"Full report: (\S+)", out).group(1)
+    text = open(report).read()
+    assert "## 2. Methods x corruptions" in text
+    # a second run reuses the finished episodes
+    assert run_demo(argv) == 0
+    assert "0 episode(s) run, 8 reused" in capsys.readouterr().out
+
+
+def test_demo_on_the_real_world_smoke(tmp_path, capsys):
+    """One val_unseen episode in the MiniWorld world: oracle text agent (or the LM agent when
+    its checkpoint ships), unwrapped vs the classical NLM baseline, 32 px frames."""
+    argv = [
+        "--out",
+        str(tmp_path),
+        "--episodes",
+        "1",
+        "--corruptions",
+        "clean,fog",
+        "--frame-size",
+        "32",
+        "--max-steps",
+        "12",
+        "--workers",
+        "1",
+        "--no-progress",
+        "--decorruptors",
+        "nlm",
+    ]
+    assert run_demo(argv) == 0
+    out = capsys.readouterr().out
+    assert "| nlm | SR |" in out and "Full report:" in out
+    assert "val_unseen" in out
