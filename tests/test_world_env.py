@@ -198,16 +198,27 @@ def test_miniworld_geometry_matches_the_navigation_grid(env, episode):
 
 
 def test_miniworld_own_step_moves_exactly_with_our_params(env, episode):
+    """MiniWorld's own step with our params (forward_step 0.25, turn_step 15, no domain
+    randomisation) moves exactly as VLNEnv does, where the target is free."""
     env.reset(episode)
     world = env._world
-    world.agent.pos = np.array([*env.position])
-    pos = world.agent.pos.copy()
-    direction = world.agent.dir
-    world.step(world.actions.turn_left)
-    assert math.isclose(world.agent.dir - direction, math.radians(15), abs_tol=1e-12)
-    world.step(world.actions.move_forward)
-    moved = np.linalg.norm(world.agent.pos - pos)
-    assert moved == 0.0 or math.isclose(moved, 0.25, abs_tol=1e-12)
+    grid = env.navgrid()
+    checked = 0
+    for k in range(24):
+        world.agent.pos = env.position.copy()
+        world.agent.dir = 0.1 + k * math.radians(15)
+        direction = world.agent.dir
+        world.step(world.actions.turn_left)
+        assert math.isclose(world.agent.dir - direction, math.radians(15), abs_tol=1e-12)
+        pos = world.agent.pos.copy()
+        target = pos + 0.25 * world.agent.dir_vec
+        world.step(world.actions.move_forward)
+        if grid.blocked(target[None, [0, 2]])[0]:
+            assert np.array_equal(world.agent.pos, pos)  # MiniWorld's intersect agrees
+        else:
+            assert math.isclose(np.linalg.norm(world.agent.pos - pos), 0.25, abs_tol=1e-12)
+            checked += 1
+    assert checked > 0
 
 
 def test_bad_inputs_raise_typed_errors(env):
