@@ -128,6 +128,7 @@ def demo_config(args: argparse.Namespace) -> tuple[EvalConfig, list[str]]:
         max_steps=args.max_steps,
         env=DEMO_ENV,
         episode_source=DEMO_EPISODE_SOURCE,
+        torch_threads=max(1, (os.cpu_count() or 1) // max(1, args.workers)),
     )
     cfg, notes = choose_agent(base, args.agent)
     decs, more = choose_decorruptors(cfg, args.decorruptors)
@@ -157,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
         say("checking what this checkout has (agent checkpoint, FlowDec weights) ...")
+        _set_threads(max(1, (os.cpu_count() or 1) // max(1, args.workers)))
         config, notes = demo_config(args)
         for note in notes:
             say("NOTE: " + note)
@@ -202,6 +204,12 @@ def run(args: argparse.Namespace) -> int:
         f"{time.perf_counter() - start:.0f} s. Full report: {report}"
     )
     return 0
+
+
+def _set_threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -203,3 +203,30 @@ def missing_weights(device: str = "cpu"):
     from flowdec.errors import CheckpointError
 
     raise CheckpointError("fake model folder /nowhere does not exist")
+
+
+def untrained_flowdec(device: str = "cpu", temporal: bool = True, steps: int = 2):
+    """FlowDec with random weights and synthetic centroids: real code paths, tiny and fast."""
+    from flowdec.centroids import ActionCentroids
+    from flowdec.codec import LatentCodec, default_codec_config
+    from flowdec.filter import FlowDec, FlowDecConfig
+    from flowdec.velocity import VelocityNet, VelocityNetConfig
+
+    codec = LatentCodec.from_config(default_codec_config(), seed=0)
+    net = VelocityNet(
+        VelocityNetConfig(
+            latent_channels=codec.latent_channels,
+            block_out_channels=(16, 16),
+            norm_num_groups=8,
+            attention=False,
+        ),
+        seed=0,
+    )
+    centroids = None
+    if temporal:
+        centroids = ActionCentroids()
+        rng = np.random.default_rng(0)
+        for a in AtomicAction:
+            centroids.update(a, rng.normal(size=(4, codec.latent_channels, 4, 4)))
+    config = FlowDecConfig(steps=steps, temporal_filter=temporal, device=device, w_theta=0.0)
+    return FlowDec(codec, net, centroids, config)

@@ -103,6 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-warp", action="store_true", help="skip the warp error")
     parser.add_argument("--device", help="cpu or cuda for decorruptors that take one")
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    parser.add_argument("--threads", type=int, help="torch CPU threads per worker")
     parser.add_argument(
         "--ray", action="store_true", help="fan the work out over Ray (pip install 'flowdec[ray]')"
     )
@@ -149,6 +150,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         ("max_steps", "max_steps"),
         ("success_distance", "success_distance"),
         ("device", "device"),
+        ("threads", "torch_threads"),
     ):
         if getattr(args, flag) is not None:
             changes[key] = getattr(args, flag)

@@ -65,6 +65,8 @@ class EvalConfig:
         save_frames: episodes (ids) whose corrupted and decorrupted frames are kept for the
             report's strips (per arm). Empty: the first episode of the run.
         device: torch device for decorruptors that accept one ("cpu" or "cuda").
+        torch_threads: torch CPU threads per worker (None: torch's default, or cores / workers
+            when several workers run). On a shared 2-core machine 1 is often fastest.
     """
 
     agent: str = "oracle-text"
@@ -90,6 +92,7 @@ class EvalConfig:
     warp_error: bool = True
     save_frames: tuple[str, ...] = ()
     device: str = "cpu"
+    torch_threads: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("decorruptors", "corruptions", "severities", "seeds", "save_frames"):
@@ -118,7 +121,7 @@ class EvalConfig:
                 raise ConfigError(f"seeds must be non-negative integers, got {s!r}")
         if self.episodes_file is None and self.split not in SPLITS:
             raise ConfigError(f"split must be one of {SPLITS}, got {self.split!r}")
-        for name in ("num_episodes", "clean_num_episodes", "max_steps"):
+        for name in ("num_episodes", "clean_num_episodes", "max_steps", "torch_threads"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, int) or value < 1):
                 raise ConfigError(f"EvalConfig.{name} must be a positive integer, got {value!r}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -108,7 +109,16 @@ def build_manifest(config: EvalConfig, episodes: list[Any], units: list[Unit]) -
         ],
         "units": [list(u.key) for u in units],
         "checkpoints": checkpoint_hashes(_checkpoint_args(config)),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": _torch_threads(config),
     }
+
+
+def _torch_threads(config: EvalConfig) -> int | None:
+    if config.torch_threads is not None:
+        return config.torch_threads
+    torch = sys.modules.get("torch")
+    return int(torch.get_num_threads()) if torch is not None else None
 
 
 def write_or_check_manifest(run_dir: Path, manifest: dict[str, Any]) -> dict[str, Any]:

@@ -11,6 +11,7 @@ saw, with the flow taken from the clean frames' depth and pose.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import re
 from pathlib import Path
@@ -27,7 +28,7 @@ from evaluation.harness.components import (
 )
 from evaluation.harness.config import CLEAN, UNWRAPPED, EvalConfig
 from evaluation.harness.probes import ComponentStats, MemoryProbe, now_ms
-from evaluation.harness.units import Unit, agent_seed, corruption_seed
+from evaluation.harness.units import Unit, agent_seed, corruption_seed, decorruptor_seed
 from flowdec.actions import AtomicAction
 from flowdec.decorruptor import Decorruptor
 from flowdec.errors import ConfigError, FlowDecError
@@ -40,6 +41,13 @@ class EpisodeError(FlowDecError, RuntimeError):
     """An episode could not be run (the agent or env misbehaved); the message names the unit."""
 
 
+def _takes_seed(fn: Any) -> bool:
+    try:
+        return "seed" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 class ProbedDecorruptor(Decorruptor):
     """Wraps a decorruptor: times each call, measures its extra peak memory, keeps its outputs.
 
@@ -47,8 +55,9 @@ class ProbedDecorruptor(Decorruptor):
     adapter fails open and passes the raw frame) and the error is counted, then re-raised.
     """
 
-    def __init__(self, inner: Decorruptor, probe: MemoryProbe):
+    def __init__(self, inner: Decorruptor, probe: MemoryProbe, seed: int | None = None):
         self.inner = inner
+        self.seed = seed
         self.name = getattr(inner, "name", type(inner).__name__)
         self.probe = probe
         self.stats = ComponentStats()
@@ -58,7 +67,12 @@ class ProbedDecorruptor(Decorruptor):
         self.elapsed_in_call_ms = 0.0
 
     def reset(self) -> None:
-        self.inner.reset()
+        """Reset the inner decorruptor; reseed it too when its ``reset`` takes ``seed`` (FlowDec
+        does), so its noise draws depend on the episode, not on the order a worker ran them."""
+        if self.seed is not None and _takes_seed(self.inner.reset):
+            self.inner.reset(seed=self.seed)
+        else:
+            self.inner.reset()
 
     def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
         pre = self.probe.stop()
@@ -235,7 +249,9 @@ def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str
     if arm.decorruptor == UNWRAPPED:
         actor = agent
     else:
-        probed = ProbedDecorruptor(ctx.get_decorruptor(arm.decorruptor), probe)
+        probed = ProbedDecorruptor(
+            ctx.get_decorruptor(arm.decorruptor), probe, seed=decorruptor_seed(unit)
+        )
         actor = wrap_agent(agent, probed, config.turn_unit)
     if hasattr(agent, "seed") and callable(agent.seed):
         agent.seed(agent_seed(unit))
@@ -317,6 +333,7 @@ def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str
         "corruption_seed": corruption_seed(unit) if schedule is not None else None,
         "corruption_schedule": schedule.to_list() if schedule is not None else [],
         "agent_seed": agent_seed(unit),
+        "decorruptor_seed": decorruptor_seed(unit) if probed else None,
         "metrics": metrics,
         "frames": step,
         "unparsable": int(unparsable),

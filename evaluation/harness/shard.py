@@ -80,6 +80,10 @@ def run_units(
 
     ``context`` reuses an in-process env, agent and decorruptors (one worker only); ``episodes``
     saves a worker from loading (or generating) the episode list again."""
+    if config.torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(config.torch_threads)
     ctx = context or RunContext(config, episodes=episodes)
     ctx.run_dir = Path(run_dir)
     ctx.setup()

@@ -119,3 +119,8 @@ def corruption_seed(unit: Unit) -> int:
 def agent_seed(unit: Unit) -> int:
     """The seed of the agent's own random draws (e.g. a random action on unparsable output)."""
     return episode_seed(unit.arm.seed, unit.scene_id, unit.episode_id, "agent")
+
+
+def decorruptor_seed(unit: Unit) -> int:
+    """The seed a stochastic decorruptor (FlowDec's noise) is reset with at the episode start."""
+    return episode_seed(unit.arm.seed, unit.scene_id, unit.episode_id, "decorruptor")
