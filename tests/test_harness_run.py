@@ -114,7 +114,7 @@ def test_identity_through_the_adapter_equals_the_plain_agent(tmp_path):
     by_arm: dict[str, dict] = {}
     for (_arm, scene, ep), r in records.items():
         by_arm.setdefault(r["decorruptor"] + "|" + r["corruption"], {})[(scene, ep)] = r
-    ignore = ("arm", "decorruptor", "decorruptor_calls", "decorruptor_failures")
+    ignore = ("arm", "decorruptor", "decorruptor_calls", "decorruptor_failures", "decorruptor_seed")
     darken_differs = False
     for corruption in cfg.corruptions:
         plain = by_arm[f"none|{corruption}"]
