@@ -193,3 +193,51 @@ def test_ray_without_ray_gives_an_install_hint(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_ray)
     with pytest.raises(ConfigError, match=r"pip install 'flowdec\[ray\]'"):
         run_eval(fake_config(), tmp_path, use_ray=True, progress=False)
+
+
+def test_time_varying_corruption_switches_mid_episode(tmp_path):
+    from test_harness_fakes import FakeEnv, fake_episodes
+
+    from evaluation.harness.runner import corruption_schedule
+
+    cfg = fake_config(
+        decorruptors=("none",),
+        corruptions=("gaussian_noise",),
+        num_episodes=2,
+        time_varying=True,
+        time_varying_to="fog",
+        switch_step=3,
+    )
+    run_eval(cfg, tmp_path, progress=False)
+    records = ResultStore(tmp_path).records()
+    assert all(
+        r["corruption_schedule"] == [[0, "gaussian_noise", 3], [3, "fog", 3]] for r in records
+    )
+    unit = plan_units(cfg, fake_episodes("val_unseen", 2))[0]
+    varying = corruption_schedule(cfg, unit)
+    constant = corruption_schedule(cfg.replace(time_varying=False), unit)
+    frame = FakeEnv().reset(fake_episodes("val_unseen", 1)[0])["rgb"]
+    for step in range(3):  # before the switch: the same noise draw as the constant schedule
+        assert np.array_equal(varying(frame, step), constant(frame, step))
+    assert not np.array_equal(varying(frame, 3), constant(frame, 3))
+
+
+def test_manifest_hashes_checkpoints_given_to_arms(tmp_path):
+    from evaluation.harness.manifest import sha256_file
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "model.safetensors").write_bytes(b"\x00weights")
+    (ckpt / "config.json").write_text("{}")
+    cfg = fake_config(
+        decorruptors=("none",),
+        corruptions=("clean",),
+        clean_num_episodes=1,
+        agent_kwargs={"checkpoint": str(ckpt)},
+    )
+    with pytest.raises(TypeError):  # the fake agent takes no checkpoint: it fails loudly
+        run_eval(cfg, tmp_path / "run", progress=False)
+    manifest = read_manifest(tmp_path / "run")
+    hashes = {k.rsplit("/", 1)[-1]: v for k, v in manifest["checkpoints"].items()}
+    assert hashes["model.safetensors"] == sha256_file(ckpt / "model.safetensors")
+    assert "config.json" in hashes and manifest["code"]["commit"]
