@@ -453,6 +453,16 @@ def figure_strip(data: ReportData, run_dir: Path, cs: tuple[str, int], path: Pat
     return path
 
 
+def _scene_walls(scene_id: str) -> list:
+    """Wall segments ((x, z), (x, z)) of an embedded-world scene; [] for other scenes."""
+    try:
+        from evaluation.world import generate_scene
+
+        return [tuple(map(tuple, seg)) for seg in generate_scene(scene_id).wall_segments()]
+    except (ImportError, ValueError, KeyError, TypeError):
+        return []
+
+
 def figure_trajectories(data: ReportData, cs: tuple[str, int], path: Path) -> Path | None:
     """Top-down (x, z) paths on one episode: reference, unwrapped and each wrapped agent."""
     recs = []
@@ -467,6 +477,8 @@ def figure_trajectories(data: ReportData, cs: tuple[str, int], path: Path) -> Pa
         return None
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.8, 4.4))
+    for a, b in _scene_walls(recs[0]["scene_id"]):
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="0.6", lw=1)
     ref = np.asarray(recs[0]["reference_path"], dtype=float)
     if len(ref):
         ax.plot(ref[:, 0], ref[:, 2], "k--", lw=2, label="reference")
