@@ -131,12 +131,16 @@ class NavGrid:
         cr = np.floor((p - self.origin) / self.cell_size).astype(np.int64)
         return cr[:, ::-1]
 
-    def segment_free(self, a: np.ndarray, b: np.ndarray, step: float = 0.05) -> bool:
-        """Whether the agent can slide straight from ``a`` to ``b`` (x, z) without collision."""
+    def segment_free(
+        self, a: np.ndarray, b: np.ndarray, step: float = 0.05, slack: float = 0.0
+    ) -> bool:
+        """Whether the agent can slide straight from ``a`` to ``b`` (x, z) without collision,
+        with its radius reduced by ``slack`` metres."""
         a, b = np.asarray(a, float), np.asarray(b, float)
         n = max(2, int(math.ceil(np.linalg.norm(b - a) / step)) + 1)
         pts = a[None] + np.linspace(0, 1, n)[:, None] * (b - a)[None]
-        return not bool(self.blocked(pts).any())
+        hit = collides(pts, self.agent_radius - slack, self.segments, self.circles)
+        return not bool(hit.any())
 
     def _build_graph(self, free: np.ndarray) -> scipy.sparse.csr_matrix:
         rows, cols = free.shape
@@ -198,7 +202,8 @@ class NavGrid:
                 if 0 <= i < rows and 0 <= j < cols and self.navigable[i, j]:
                     centre = self.cell_centres(np.array([i * cols + j]))[0]
                     d = float(np.linalg.norm(centre - goal))
-                    if d <= 0.3 and self.segment_free(goal, centre):
+                    # slack: a goal rounded to 0.1 mm may touch a wall by a hair
+                    if d <= 0.3 and self.segment_free(goal, centre, slack=0.01):
                         seeds.append(i * cols + j)
                         seed_w.append(d)
         if not seeds:
