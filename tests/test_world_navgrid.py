@@ -71,3 +71,10 @@ def test_collides_is_strict_like_miniworld():
     circles = np.array([[1.0, 1.0, 0.5]])
     assert collides(np.array([[1.7, 1.0]]), 0.25, np.zeros((0, 2, 2)), circles)[0]
     assert not collides(np.array([[1.76, 1.0]]), 0.25, np.zeros((0, 2, 2)), circles)[0]
+
+
+def test_goal_touching_a_wall_by_a_hair_still_seeds_the_field():
+    # a goal rounded onto the inflated wall (0.25 m - 1e-5 from it) is a valid goal
+    grid = NavGrid(_scene([_room(0, 0, 4, 0, 4)]))
+    field = grid.distance_field(np.array([0.25 - 1e-5, 2.0]))
+    assert float(field(np.array([[2.25, 2.0]]))[0]) == pytest.approx(2.0, abs=0.06)
