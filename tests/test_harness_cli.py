@@ -112,3 +112,9 @@ def test_eval_errors_are_reported_not_raised(tmp_path, capsys):
         )
     )
     assert code == 2 and "unknown agent 'nope'" in capsys.readouterr().err
+
+
+def test_list_names_what_is_registered(capsys):
+    assert cli.run(parse(["--list"])) == 0
+    out = capsys.readouterr().out
+    assert "oracle-text" in out and "identity" in out and "nlm" in out and "fog" in out

@@ -115,6 +115,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--estimate-only", action="store_true", help="print the estimate, stop")
     parser.add_argument("--report-only", action="store_true", help="only write the report")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--list",
+        action="store_true",
+        help="list the registered agents, decorruptors and corruptions",
+    )
+
+
+def list_registered() -> str:
+    """Registered agents, decorruptors and corruptions, one line each."""
+    from evaluation.corruptions import corruption_names
+    from evaluation.harness.agents import AGENTS
+    from evaluation.harness.components import load_builtin_decorruptors
+
+    return "\n".join(
+        [
+            "agents:       " + ", ".join(AGENTS.names()) + "  (or pkg.module:factory)",
+            "decorruptors: none (unwrapped), "
+            + ", ".join(load_builtin_decorruptors())
+            + "  (or pkg.module:Class)",
+            "corruptions:  clean, " + ", ".join(corruption_names()) + "  (or destructive, all)",
+        ]
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
@@ -176,6 +198,9 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     try:
+        if args.list:
+            print(list_registered())
+            return 0
         if args.report_only:
             report = write_report(out)
             print(headline_table(out))
