@@ -235,7 +235,9 @@ def test_manifest_hashes_checkpoints_given_to_arms(tmp_path):
         clean_num_episodes=1,
         agent_kwargs={"checkpoint": str(ckpt)},
     )
-    with pytest.raises(TypeError):  # the fake agent takes no checkpoint: it fails loudly
+    from evaluation.harness.runner import EpisodeError
+
+    with pytest.raises(EpisodeError, match="TypeError.*checkpoint"):  # the fake takes none
         run_eval(cfg, tmp_path / "run", progress=False)
     manifest = read_manifest(tmp_path / "run")
     hashes = {k.rsplit("/", 1)[-1]: v for k, v in manifest["checkpoints"].items()}

@@ -21,9 +21,9 @@ from evaluation.harness.components import load_run_episodes
 from evaluation.harness.config import EvalConfig
 from evaluation.harness.manifest import build_manifest, write_or_check_manifest
 from evaluation.harness.results import ResultStore
-from evaluation.harness.runner import RunContext, run_unit
+from evaluation.harness.runner import EpisodeError, RunContext, run_unit
 from evaluation.harness.units import Unit, plan_units
-from flowdec.errors import ConfigError
+from flowdec.errors import ConfigError, FlowDecError
 
 
 def shard_units(units: Sequence[Unit], num_shards: int) -> list[list[Unit]]:
@@ -95,7 +95,15 @@ def run_units(
         bar = tqdm(units, desc=f"eval {part}", position=position, disable=not progress, leave=False)
         for unit in bar:
             bar.set_postfix_str(f"{unit.arm.decorruptor}/{unit.arm.corruption}")
-            record = run_unit(unit, ctx, save_frames=unit.episode_id in keep_frames)
+            try:
+                record = run_unit(unit, ctx, save_frames=unit.episode_id in keep_frames)
+            except FlowDecError:
+                raise
+            except Exception as err:  # name the episode: a bare traceback does not
+                raise EpisodeError(
+                    f"episode {unit.key} failed: {type(err).__name__}: {err} (finished episodes "
+                    "are kept; rerun the same command to resume)"
+                ) from err
             store.append(record, part=part)
     finally:
         if context is None:
