@@ -44,9 +44,9 @@ from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
 
 
 def psnr_batch(out: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """Per-frame PSNR of (N, H, W, 3) uint8 arrays."""
+    """Per-frame PSNR of (N, H, W, 3) uint8 arrays, capped at 100 dB (identical frames)."""
     mse = ((out.astype(np.float64) - ref.astype(np.float64)) ** 2).mean(axis=(1, 2, 3))
-    return 10 * np.log10(255.0**2 / np.maximum(mse, 1e-10))
+    return np.minimum(10 * np.log10(255.0**2 / np.maximum(mse, 1e-12)), 100.0)
 
 
 def load_pairs(directory: str, n: int, seed: int):

@@ -224,3 +224,12 @@ def test_config_validation_and_registry():
         FlowDecConfig(dtype="int8")
     assert FlowDecConfig.from_dict(FlowDecConfig(steps=5).to_dict()) == FlowDecConfig(steps=5)
     assert "flowdec" in DECORRUPTORS and "flowdec-c1" in DECORRUPTORS
+
+
+def test_bfloat16_runs_and_returns_frames():
+    fd = tiny_flowdec(dtype="bfloat16", w_theta=0.0)
+    f = frames(2)
+    fd.decorrupt(f[0])
+    out = fd.decorrupt(f[1], A.FORWARD_25)
+    assert out.dtype == np.uint8 and out.shape == f[1].shape and fd.last_stats.c3_ran
+    assert next(fd.net.parameters()).dtype == torch.bfloat16

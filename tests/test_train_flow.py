@@ -158,3 +158,14 @@ def test_c3_decorrupts_the_previous_augmented_frame(monkeypatch):
     assert len(rollout) == 2 and all(z.shape[0] == 3 and torch.all(z == 3.0) for z in rollout)
     assert counts == {"c1": 1, "c2": 2, "c3": 3}
     assert int((kinds == Condition.C3).sum()) == 3 and loss.requires_grad
+
+
+def test_cli_arguments_parse():
+    from flowdec.cli import build_parser
+
+    args = build_parser("train-flow").parse_args(
+        ["train-flow", "--codec", "c", "--data", "d", "--out", "o", "--steps", "10", "--resume"]
+    )
+    assert args.steps == 10 and args.resume and args.data == ["d"] and args.lr == 5e-5
+    args = build_parser("centroids").parse_args(["centroids", "--model", "m", "--data", "d"])
+    assert args.model == "m" and args.merge == []
