@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -258,3 +259,15 @@ def evaluate(config: EvalConfig, out: Path, args: argparse.Namespace) -> Any:
         )
     finally:
         ctx.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m evaluation.harness.cli ...`` (the same as ``flowdec eval ...``)."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    parser = argparse.ArgumentParser(prog="flowdec eval", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
