@@ -41,6 +41,7 @@ def test_report_writes_tables_and_figures(run_dir):
         "## 6. Unparsable",
     ):
         assert heading in text
+    assert "Recovery ratio (SR_dec - SR_cor) / (SR_clean - SR_cor) per corruption" in text
     figures = report.parent / "figures"
     names = {p.name for p in figures.glob("*.png")}
     assert {"sr_bars.png", "trajectories.png", "strip_fog_3.png"} <= names

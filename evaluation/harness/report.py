@@ -216,6 +216,32 @@ def table_methods(data: ReportData) -> str:
     return md_table(header, rows)
 
 
+def table_recovery(data: ReportData) -> str:
+    """Recovery ratio per corruption and of the average, per wrapped method ("n/a" where the
+    corruption took no success rate away from the unwrapped agent)."""
+    sr_clean = _clean_sr(data)
+    if data.baseline is None or sr_clean is None or not data.corrupted:
+        return "_Needs the unwrapped arm on clean and corrupted frames._"
+    header = ["Method", *[data.label(cs) for cs in data.corrupted], "Avg."]
+    rows = []
+    for method in data.methods:
+        if method == data.baseline:
+            continue
+        cells = []
+        for cs in [*data.corrupted, None]:
+            if cs is None:
+                dec = data.pooled(method, "success", data.corrupted)
+                cor = data.pooled(data.baseline, "success", data.corrupted)
+            else:
+                s_dec, s_cor = data.get(method, *cs), data.get(data.baseline, *cs)
+                dec = s_dec.metrics["success"] if s_dec else None
+                cor = s_cor.metrics["success"] if s_cor else None
+            ratio = recovery_ratio(dec.mean, cor.mean, sr_clean) if dec and cor else None
+            cells.append("n/a" if ratio is None else f"{ratio:.2f}")
+        rows.append([method_label(method), *cells])
+    return md_table(header, rows)
+
+
 def table_warp(data: ReportData) -> str:
     """Paper table 3: mean warp error of the frames the agent saw (lower is better)."""
     header = ["Method", *[data.label(cs) for cs in data.conditions], "Avg. (corrupted)"]
@@ -567,6 +593,10 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
         "## 2. Methods x corruptions (SR, SPL in %)",
         "",
         table_methods(data),
+        "",
+        "Recovery ratio (SR_dec - SR_cor) / (SR_clean - SR_cor) per corruption:",
+        "",
+        table_recovery(data),
         "",
         "## 3. Warp error of the frames the agent saw (lower is better)",
         "",
