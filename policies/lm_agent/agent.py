@@ -1,0 +1,147 @@
+"""The LM navigation agent with NaVid's habitat-style signature.
+
+``reset()`` starts an episode; ``act(observations, info=None, episode_id=None)`` appends
+``observations["rgb"]`` to the frame history (every call, like NaVid, so a decorruptor must clean
+the frame before ``act`` sees it), and when no action is queued asks the model for an answer
+("The next action is turn left 45 degrees"), parses it with :func:`flowdec.parser.parse_action`
+(dialect ``navid``) into atomic steps and queues them; each call returns one habitat action id
+{"action": 0 STOP | 1 FORWARD | 2 LEFT | 3 RIGHT}.
+
+Parse-failure rule (documented, counted in ``stats["parse_failures"]``): when the generated text
+raises :class:`flowdec.ActionParseError`, the agent executes ``on_parse_error``: "forward" (the
+default: one 25 cm step, cheap and keeps the episode alive), "stop" (ends the episode) or
+"random" (NaVid's own rule: a random non-stop action drawn from the agent's seeded generator).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from flowdec.actions import AtomicAction
+from flowdec.errors import ActionParseError, ConfigError, FrameError
+from flowdec.parser import parse_action
+from policies.lm_agent.model import LMNavModel, StepInput, select_history
+from policies.lm_agent.tokenizer import decode
+from policies.lm_agent.vision import frames_to_tensor, prepare_frame
+
+OnParseError = Literal["forward", "stop", "random"]
+PARSE_ERROR_RULES: tuple[str, ...] = ("forward", "stop", "random")
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+class LMNavAgent:
+    """NaVid-style agent around an :class:`LMNavModel`.
+
+    Args:
+        model: the model (put in eval mode here).
+        on_parse_error: the parse-failure rule, see the module docstring.
+        seed: seeds the generator of the "random" rule.
+    """
+
+    def __init__(self, model: LMNavModel, on_parse_error: OnParseError = "forward", seed: int = 0):
+        if on_parse_error not in PARSE_ERROR_RULES:
+            raise ConfigError(
+                f"on_parse_error must be one of {PARSE_ERROR_RULES}, got {on_parse_error!r}"
+            )
+        self.model = model.eval()
+        self.config = model.config
+        self.on_parse_error = on_parse_error
+        self._rng = np.random.default_rng(seed)
+        self.stats = {"calls": 0, "decisions": 0, "parse_failures": 0}
+        self.reset()
+
+    @classmethod
+    def from_pretrained(
+        cls, folder: str | Path | None = None, device: str | torch.device | None = None, **kw
+    ) -> LMNavAgent:
+        """Load a checkpoint folder (default: the shipped ``policies/pretrained/lm-agent``)."""
+        from policies.lm_agent.checkpoint import load_checkpoint
+
+        folder = Path(folder) if folder is not None else default_checkpoint()
+        return cls(load_checkpoint(folder, device or default_device()), **kw)
+
+    def reset(self) -> None:
+        """Forget the episode: history, queued actions, instruction."""
+        self._feats: list[torch.Tensor] = []
+        self._queue: deque[AtomicAction] = deque()
+        self._instruction: str | None = None
+        self._instruction_ids: tuple[int, ...] = ()
+        self.last_text: str | None = None
+        self.texts: list[str] = []
+
+    @torch.no_grad()
+    def _encode(self, rgb: np.ndarray) -> torch.Tensor:
+        frame = prepare_frame(rgb, self.config.frame_size)[None]
+        return self.model.encoder.features(frames_to_tensor(frame).to(self.model.device))[0]
+
+    def _instruction_of(self, observations: dict) -> str:
+        instr = observations.get("instruction")
+        text = instr.get("text") if isinstance(instr, dict) else instr
+        if not isinstance(text, str):
+            raise ConfigError('observations["instruction"]["text"] must be a string')
+        return text
+
+    def generate_text(self) -> str:
+        """The model's answer for the current history (the latest frame is the current one)."""
+        if not self._feats:
+            raise ConfigError("generate_text needs at least one frame: call act first")
+        t = len(self._feats) - 1
+        hist = select_history(t, self.config.max_history)
+        feats = torch.stack([self._feats[i] for i in hist] + [self._feats[t]], 0)
+        step = StepInput(
+            history=tuple(range(len(hist))),
+            ages=tuple(t - i for i in hist),
+            current=len(hist),
+            instruction=self._instruction_ids,
+        )
+        return decode(self.model.tokenizer, self.model.generate(feats, step))
+
+    def _fallback(self) -> AtomicAction:
+        if self.on_parse_error == "stop":
+            return AtomicAction.STOP
+        if self.on_parse_error == "random":
+            hid = int(self._rng.integers(1, 4))
+            return AtomicAction.from_habitat_id(hid, self.config.turn_unit)
+        return AtomicAction.FORWARD_25
+
+    def act(self, observations: dict, info: dict | None = None, episode_id=None) -> dict:
+        """One habitat action id for ``observations`` ({"rgb": HxWx3 uint8, "instruction": ...}).
+
+        Returns:
+            {"action": int} with 0 STOP, 1 MOVE_FORWARD, 2 TURN_LEFT, 3 TURN_RIGHT.
+        """
+        if not isinstance(observations, dict) or "rgb" not in observations:
+            raise FrameError('observations must be a dict with an "rgb" frame')
+        text = self._instruction_of(observations)
+        if text != self._instruction:
+            self._instruction = text
+            self._instruction_ids = self.model.instruction_ids(text)
+        self._feats.append(self._encode(observations["rgb"]))
+        self.stats["calls"] += 1
+        if not self._queue:
+            self.stats["decisions"] += 1
+            answer = self.generate_text()
+            self.last_text = answer
+            self.texts.append(answer)
+            try:
+                parsed = parse_action(
+                    answer, "navid", self.config.turn_unit, max_repeat=self.config.max_repeat
+                )
+                self._queue.extend(parsed.atomic)
+            except ActionParseError:
+                self.stats["parse_failures"] += 1
+                self._queue.append(self._fallback())
+        return {"action": self._queue.popleft().habitat_id}
+
+
+def default_checkpoint() -> Path:
+    """Folder of the shipped checkpoint, ``policies/pretrained/lm-agent``."""
+    return Path(__file__).resolve().parent.parent / "pretrained" / "lm-agent"

@@ -1,0 +1,119 @@
+"""Configuration of the LM navigation agent: one typed dataclass, saved as JSON beside the weights.
+
+The defaults give a compact model (about 1-2 M parameters) that runs in tens of milliseconds per
+step on a CPU at 64x64 input, in the NaVid layout: every history frame becomes a few pooled visual
+tokens, the current frame more tokens, followed by the instruction and the answer text.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+from flowdec.actions import check_turn_unit
+from flowdec.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class LMAgentConfig:
+    """Hyperparameters of :class:`policies.lm_agent.model.LMNavModel` and its agent.
+
+    Attributes:
+        frame_size: frames are resized to ``frame_size x frame_size`` before encoding.
+        vision_channels: channels of the four convolution stages of the frame encoder.
+        current_grid: the current frame is pooled to ``current_grid**2`` visual tokens.
+        history_grid: each history frame is pooled to ``history_grid**2`` visual tokens.
+        max_history: at most this many history frames are given to the model; longer histories
+            are subsampled uniformly over the whole episode (first and latest frame kept).
+        max_instruction_tokens: instruction tokens beyond this are cut.
+        max_answer_tokens: greedy generation stops after this many tokens.
+        d_model, n_layer, n_head: the GPT-2 style causal language model.
+        dropout: dropout of the language model (training only).
+        turn_unit: the benchmark's turn step in degrees (15: R2R-CE, 30: RxR-CE / NaVid).
+        max_repeat: at most this many atomic steps per generated command (NaVid: 3).
+        constrained: decode with the action grammar so every answer parses (NaVid does not;
+            False gives free decoding and the agent's parse-failure rule).
+        aux_loss_weight: weight of the training-only auxiliary loss (the answer predicted from
+            the current frame's visual tokens alone), which grounds the frame encoder early.
+    """
+
+    frame_size: int = 64
+    vision_channels: tuple[int, int, int, int] = (32, 64, 96, 128)
+    current_grid: int = 4
+    history_grid: int = 2
+    max_history: int = 24
+    max_instruction_tokens: int = 48
+    max_answer_tokens: int = 12
+    d_model: int = 128
+    n_layer: int = 4
+    n_head: int = 4
+    dropout: float = 0.0
+    turn_unit: int = 15
+    max_repeat: int = 3
+    constrained: bool = False
+    aux_loss_weight: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.frame_size < 16 or self.frame_size % 8:
+            raise ConfigError(
+                f"frame_size must be a multiple of 8 and >= 16, got {self.frame_size}"
+            )
+        if len(self.vision_channels) != 4 or min(self.vision_channels) < 1:
+            raise ConfigError(
+                f"vision_channels must be 4 positive ints, got {self.vision_channels}"
+            )
+        feat = self.frame_size // 8
+        for name in ("current_grid", "history_grid"):
+            grid = getattr(self, name)
+            if not 1 <= grid <= feat:
+                raise ConfigError(f"{name} must be in 1..{feat} for frame_size {self.frame_size}")
+        if self.max_history < 0:
+            raise ConfigError(f"max_history must be >= 0, got {self.max_history}")
+        if self.max_instruction_tokens < 1 or self.max_answer_tokens < 4:
+            raise ConfigError("max_instruction_tokens must be >= 1 and max_answer_tokens >= 4")
+        if self.d_model % self.n_head:
+            raise ConfigError(f"d_model {self.d_model} is not divisible by n_head {self.n_head}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
+        check_turn_unit(self.turn_unit)
+        if self.aux_loss_weight < 0:
+            raise ConfigError(f"aux_loss_weight must be >= 0, got {self.aux_loss_weight}")
+        if not 1 <= self.max_repeat <= 3:
+            raise ConfigError(f"max_repeat must be 1..3, got {self.max_repeat}")
+
+    @property
+    def visual_tokens(self) -> int:
+        """Most visual tokens one step can hold (full history plus the current frame)."""
+        return self.max_history * self.history_grid**2 + self.current_grid**2
+
+    @property
+    def max_positions(self) -> int:
+        """Positions the language model must hold: visual + instruction + separator + answer."""
+        return self.visual_tokens + self.max_instruction_tokens + 1 + self.max_answer_tokens
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["vision_channels"] = list(self.vision_channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> LMAgentConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown LMAgentConfig keys {unknown}; known: {sorted(known)}")
+        d = dict(d)
+        if "vision_channels" in d:
+            d["vision_channels"] = tuple(int(c) for c in d["vision_channels"])
+        return cls(**d)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> LMAgentConfig:
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"cannot read LMAgentConfig from {path}: {exc}") from exc

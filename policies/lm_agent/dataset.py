@@ -1,0 +1,114 @@
+"""The aggregated imitation dataset: episode records, their npz shards, and training batches.
+
+Shards are plain ``.npz`` files (``allow_pickle=False`` on load): frames concatenated with
+per-episode offsets, labels, instruction strings as a unicode array.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowdec.errors import CheckpointError
+from policies.lm_agent.model import LMNavModel, StepInput, select_history
+from policies.lm_agent.rollout import EpisodeRecord
+from policies.lm_agent.text import Command, all_commands
+from policies.lm_agent.tokenizer import EOS, encode, special_id
+from policies.lm_agent.vision import frames_to_tensor
+
+
+def save_shard(path: str | Path, records: list[EpisodeRecord]) -> None:
+    """Write ``records`` to one npz shard."""
+    lengths = np.array([len(r.frames) for r in records], np.int64)
+    np.savez(
+        path,
+        frames=np.concatenate([r.frames for r in records]),
+        lengths=lengths,
+        label_ids=np.concatenate([r.label_ids for r in records]),
+        label_repeat=np.concatenate([r.label_repeat for r in records]),
+        instructions=np.array([r.instruction for r in records]),
+        success=np.array([r.success for r in records]),
+        driver=np.array([r.driver for r in records]),
+    )
+
+
+def load_shard(path: str | Path) -> list[EpisodeRecord]:
+    """Read a shard written by :func:`save_shard`."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            ends = np.cumsum(z["lengths"])
+            starts = ends - z["lengths"]
+            frames, ids, rep = z["frames"], z["label_ids"], z["label_repeat"]
+            return [
+                EpisodeRecord(
+                    frames=frames[a:b],
+                    label_ids=ids[a:b],
+                    label_repeat=rep[a:b],
+                    instruction=str(z["instructions"][i]),
+                    success=bool(z["success"][i]),
+                    driver=str(z["driver"][i]),
+                )
+                for i, (a, b) in enumerate(zip(starts, ends, strict=True))
+            ]
+    except (OSError, KeyError, ValueError) as exc:
+        raise CheckpointError(f"cannot read data shard {path}: {exc}") from exc
+
+
+class ImitationDataset:
+    """All records so far; ``batch`` draws (frame tensor, steps) for :meth:`LMNavModel.loss`."""
+
+    def __init__(self, records: list[EpisodeRecord] | None = None):
+        self.records: list[EpisodeRecord] = list(records or [])
+
+    def add(self, records: list[EpisodeRecord]) -> None:
+        self.records.extend(r for r in records if len(r.frames))
+
+    @property
+    def num_frames(self) -> int:
+        return sum(len(r.frames) for r in self.records)
+
+    def batch(
+        self, model: LMNavModel, rng: np.random.Generator, episodes: int = 8, per_episode: int = 4
+    ) -> tuple[torch.Tensor, list[StepInput]]:
+        """A batch of ``episodes * per_episode`` labelled frames.
+
+        Returns:
+            frames (F, 3, S, S) float in [-1, 1] on the model's device, and the steps indexing it.
+        """
+        cfg = model.config
+        eos = special_id(model.tokenizer, EOS)
+        index = {c: i for i, c in enumerate(all_commands(cfg.turn_unit, cfg.max_repeat))}
+        weights = np.array([len(r.frames) for r in self.records], float)
+        picks = rng.choice(len(self.records), size=episodes, p=weights / weights.sum())
+        rows: list[np.ndarray] = []
+        steps: list[StepInput] = []
+        offset = 0
+        for e in picks:
+            rec = self.records[e]
+            instr = model.instruction_ids(rec.instruction)
+            ts = rng.choice(len(rec.frames), size=min(per_episode, len(rec.frames)), replace=False)
+            needed: dict[int, int] = {}
+            for t in ts:
+                for i in select_history(int(t), cfg.max_history) + [int(t)]:
+                    needed.setdefault(i, offset + len(needed))
+            order = sorted(needed, key=needed.get)
+            rows.append(rec.frames[order])
+            offset += len(order)
+            for t in ts:
+                hist = select_history(int(t), cfg.max_history)
+                cmd: Command = rec.label(int(t))
+                answer = tuple(encode(model.tokenizer, cmd.text())) + (eos,)
+                steps.append(
+                    StepInput(
+                        history=tuple(needed[i] for i in hist),
+                        ages=tuple(int(t) - i for i in hist),
+                        current=needed[int(t)],
+                        instruction=instr,
+                        answer=answer,
+                        command=index.get(cmd, -1),
+                    )
+                )
+        frames = frames_to_tensor(np.concatenate(rows)).to(model.device)
+        return frames, steps

@@ -1,0 +1,436 @@
+"""Behaviour cloning of the oracle with DAgger rounds: ``python -m policies.lm_agent.train``.
+
+Round 0: the oracle drives ``--episodes`` train episodes; every frame is labelled with the
+oracle's next command in NaVid text (identical steps merged, "move forward 75 cm"). Rounds
+1..``--dagger-rounds``: the current agent drives ``--dagger-episodes`` episodes and the oracle
+labels every frame it reaches (see :mod:`policies.lm_agent.rollout`); the data are aggregated and
+training goes on. Clean frames only, as NaVid is trained.
+
+Resumable (``--resume``: the run folder keeps data shards, the latest weights, the optimizer and
+``state.json``), seedable (``--seed``: model init, batch draws and DAgger episode draws), with tqdm
+bars; the command line and wall times go into ``state.json`` and the checkpoint's
+``training.json``. CUDA is used where present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from flowdec.errors import CheckpointError, ConfigError
+from policies.lm_agent.agent import LMNavAgent, default_device
+from policies.lm_agent.checkpoint import load_checkpoint, save_checkpoint
+from policies.lm_agent.config import LMAgentConfig
+from policies.lm_agent.dataset import ImitationDataset, load_shard, save_shard
+from policies.lm_agent.model import LMNavModel
+from policies.lm_agent.rollout import ShadowLabeler, agent_rollout, oracle_rollout
+from policies.lm_agent.tokenizer import build_tokenizer
+from policies.lm_agent.worlds import WORLDS, World, get_world
+
+
+def path_length(episode) -> float:
+    """Length in metres of an episode's reference path (0 if it has none)."""
+    ref = np.asarray(getattr(episode, "reference_path", ()) or (), float)
+    return float(np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()) if len(ref) > 1 else 0.0
+
+
+def select_episodes(world: World, split: str, n: int | None, max_path_m: float | None) -> list:
+    """Episodes of ``split`` (at most ``n`` after the difficulty filter ``max_path_m``)."""
+    eps = world.episodes(split, None if max_path_m else n)
+    if max_path_m:
+        eps = [e for e in eps if path_length(e) <= max_path_m]
+    return eps[:n] if n else eps
+
+
+def _save_optimizer(opt: torch.optim.Optimizer, folder: Path) -> None:
+    sd = opt.state_dict()
+    tensors = {}
+    for idx, st in sd["state"].items():
+        for k, v in st.items():
+            tensors[f"{idx}.{k}"] = torch.as_tensor(v).detach().cpu().contiguous()
+    save_file(tensors, str(folder / "optimizer.safetensors"))
+    (folder / "optimizer.json").write_text(json.dumps(sd["param_groups"]))
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, folder: Path) -> None:
+    tensors = load_file(str(folder / "optimizer.safetensors"))
+    state: dict[int, dict] = {}
+    for key, v in tensors.items():
+        idx, k = key.split(".", 1)
+        state.setdefault(int(idx), {})[k] = v
+    groups = json.loads((folder / "optimizer.json").read_text())
+    opt.load_state_dict({"state": state, "param_groups": groups})
+
+
+def _lr(step: int, total: int, base: float, warmup: int = 100) -> float:
+    if step < warmup:
+        return base * (step + 1) / warmup
+    frac = (step - warmup) / max(1, total - warmup)
+    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+
+
+def train_step(
+    model: LMNavModel,
+    opt: torch.optim.Optimizer,
+    dataset: ImitationDataset,
+    rng: np.random.Generator,
+    batch_episodes: int = 8,
+    per_episode: int = 4,
+) -> float:
+    """One optimiser step on a batch drawn with ``rng``; returns the loss."""
+    frames, steps = dataset.batch(model, rng, batch_episodes, per_episode)
+    loss = model.loss(frames, steps)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    return float(loss.detach())
+
+
+def _seed_of(*parts: int) -> int:
+    return int(np.random.default_rng(list(parts)).integers(2**31))
+
+
+def evaluate_agent(agent, world: World, episodes: list, frame_size: int, desc: str = "eval"):
+    """Success rate of ``agent`` on ``episodes`` (success: STOP within the goal radius)."""
+    env = world.make_env(frame_size)
+    wins = 0
+    for ep in tqdm(episodes, desc=desc, leave=False):
+        obs = env.reset(ep)
+        agent.reset()
+        while not env.episode_over:
+            obs = env.step(_atomic(agent.act(obs)["action"], world.turn_unit))
+        wins += bool(env.called_stop and env.geodesic_distance() <= ep.goals[0]["radius"])
+    env.close()
+    return wins / max(1, len(episodes))
+
+
+def _atomic(habitat_id: int, turn_unit: int):
+    from flowdec.actions import AtomicAction
+
+    return AtomicAction.from_habitat_id(habitat_id, turn_unit)
+
+
+class Trainer:
+    """One run folder: ``data/round-XX.npz``, ``latest/`` (weights + optimizer), ``state.json``."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.out = Path(args.out)
+        self.device = torch.device(args.device) if args.device else default_device()
+        self.world = get_world(args.world, args.turn_unit, args.max_steps)
+        self.state_path = self.out / "state.json"
+
+    # --- set-up -----------------------------------------------------------------------------
+    def _config(self) -> LMAgentConfig:
+        a = self.args
+        return replace(
+            LMAgentConfig(),
+            frame_size=a.frame_size,
+            max_history=a.max_history,
+            d_model=a.d_model,
+            n_layer=a.n_layer,
+            n_head=a.n_head,
+            turn_unit=a.turn_unit,
+            max_repeat=a.max_repeat,
+            dropout=a.dropout,
+        )
+
+    def setup(self) -> None:
+        a = self.args
+        self.train_eps = select_episodes(self.world, "train", a.episodes_pool, a.max_path_m)
+        if not self.train_eps:
+            raise ConfigError("no train episodes after the difficulty filter")
+        if self.args.resume and self.state_path.is_file():
+            self.state = json.loads(self.state_path.read_text())
+            fresh = (self.state["round"], self.state["phase"], self.state["step"]) == (
+                0,
+                "train",
+                0,
+            )
+            if fresh:  # only data so far (--collect-only): build the model from today's args
+                tok = build_tokenizer(e.instruction_text for e in self.train_eps)
+                with torch.random.fork_rng(devices=[]):
+                    torch.manual_seed(a.seed)
+                    self.model = LMNavModel(self._config(), tok).to(self.device).train()
+                self.state["num_parameters"] = self.model.num_parameters()
+                self.state["args"] = vars(a)
+            else:
+                self.model = load_checkpoint(self.out / "latest", self.device).train()
+            self.dataset = ImitationDataset()
+            for r in range(self.state["round"] + (self.state["phase"] == "train")):
+                self.dataset.add(load_shard(self.out / "data" / f"round-{r:02d}.npz"))
+            self.opt = self._optimizer()
+            if not fresh and (self.out / "latest" / "optimizer.safetensors").is_file():
+                _load_optimizer(self.opt, self.out / "latest")
+            self.state["resumed"] = self.state.get("resumed", 0) + 1
+            return
+        if self.out.exists() and any(self.out.iterdir()) and not a.resume:
+            raise ConfigError(f"{self.out} is not empty: pass --resume or a new --out")
+        (self.out / "data").mkdir(parents=True, exist_ok=True)
+        tok = build_tokenizer(e.instruction_text for e in self.train_eps)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(a.seed)
+            self.model = LMNavModel(self._config(), tok).to(self.device).train()
+        self.dataset = ImitationDataset()
+        self.opt = self._optimizer()
+        self.state = {
+            "round": 0,
+            "phase": "collect",
+            "step": 0,
+            "wall_s": {},
+            "rounds": [],
+            "command": " ".join(shlex.quote(x) for x in sys.argv),
+            "args": vars(a),
+            "num_parameters": self.model.num_parameters(),
+            "device": str(self.device),
+            "train_episodes_pool": len(self.train_eps),
+            "train_path_m_mean": float(np.mean([path_length(e) for e in self.train_eps])),
+        }
+
+    def _optimizer(self) -> torch.optim.Optimizer:
+        return torch.optim.AdamW(self.model.parameters(), lr=self.args.lr, weight_decay=0.01)
+
+    def _save_state(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        tmp = self.state_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.state, indent=2, default=str) + "\n")
+        tmp.replace(self.state_path)
+
+    def _save_latest(self) -> None:
+        save_checkpoint(self.model, self.out / "latest", training=self.training_info())
+        _save_optimizer(self.opt, self.out / "latest")
+
+    def training_info(self) -> dict:
+        s = self.state
+        return {
+            k: s.get(k)
+            for k in (
+                "command",
+                "args",
+                "wall_s",
+                "rounds",
+                "num_parameters",
+                "device",
+                "train_episodes_pool",
+                "train_path_m_mean",
+                "resumed",
+            )
+        } | {"frames": self.dataset.num_frames, "episodes": len(self.dataset.records)}
+
+    def _add_wall(self, key: str, seconds: float) -> None:
+        self.state["wall_s"][key] = self.state["wall_s"].get(key, 0.0) + seconds
+
+    # --- phases -----------------------------------------------------------------------------
+    def collect(self, r: int) -> None:
+        a = self.args
+        t0 = time.time()
+        rng = np.random.default_rng([a.seed, r, 1])
+        fs = self.model.config.frame_size
+        env = self.world.make_env(fs)
+        if r == 0:
+            n = min(a.episodes, len(self.train_eps))
+            eps = [self.train_eps[i] for i in rng.permutation(len(self.train_eps))[:n]]
+            eps.sort(key=lambda e: getattr(e, "scene_id", ""))  # one house build per scene
+            oracle = self.world.make_oracle(env)
+            recs = [
+                oracle_rollout(env, oracle, ep, fs, a.max_repeat)
+                for ep in tqdm(eps, desc="round 0: oracle drives")
+            ]
+            stats = {"driver": "oracle"}
+        else:
+            eps = [self.train_eps[i] for i in rng.choice(len(self.train_eps), a.dagger_episodes)]
+            eps.sort(key=lambda e: getattr(e, "scene_id", ""))
+            shadow = self.world.make_env(a.shadow_frame_size)
+            labeler = ShadowLabeler(shadow, self.world.make_oracle(shadow), a.max_repeat)
+            agent = LMNavAgent(self.model.eval(), on_parse_error="forward", seed=a.seed + r)
+            cap = a.dagger_max_steps
+            recs = [
+                agent_rollout(env, agent, labeler, ep, fs, max_steps=cap)
+                for ep in tqdm(eps, desc=f"round {r}: agent drives")
+            ]
+            self.model.train()
+            stats = {
+                "driver": "agent",
+                "shadow_replays": labeler.replays,
+                "shadow_replayed_steps": labeler.replayed_steps,
+                "parse_failures": agent.stats["parse_failures"],
+            }
+            shadow.close()
+        env.close()
+        save_shard(self.out / "data" / f"round-{r:02d}.npz", recs)
+        self.dataset.add(recs)
+        stats |= {
+            "round": r,
+            "episodes": len(recs),
+            "frames": int(sum(len(x.frames) for x in recs)),
+            "driver_success": float(np.mean([x.success for x in recs])),
+            "collect_s": time.time() - t0,
+        }
+        self.state["rounds"].append(stats)
+        self._add_wall("collect", time.time() - t0)
+        tqdm.write(json.dumps(stats))
+
+    def train_round(self, r: int, deadline: float) -> bool:
+        """Train round ``r`` from ``state["step"]``; False if the deadline cut it short."""
+        a = self.args
+        total = a.steps if r == 0 else a.dagger_steps
+        start = self.state["step"]
+        bar = tqdm(range(start, total), desc=f"round {r}: train", initial=start, total=total)
+        t0 = time.time()
+        losses: list[float] = []
+        self.model.train()
+        done = True
+        with torch.random.fork_rng(devices=[]):
+            for step in bar:
+                torch.manual_seed(_seed_of(a.seed, r, step, 2))
+                rng = np.random.default_rng([a.seed, r, step, 3])
+                for g in self.opt.param_groups:
+                    g["lr"] = _lr(step, total, a.lr if r == 0 else a.dagger_lr)
+                losses.append(
+                    train_step(
+                        self.model, self.opt, self.dataset, rng, a.batch_episodes, a.per_episode
+                    )
+                )
+                if step % 20 == 0:
+                    bar.set_postfix(loss=f"{np.mean(losses[-50:]):.3f}")
+                self.state["step"] = step + 1
+                if (step + 1) % a.save_every == 0 or time.time() > deadline:
+                    self._add_wall("train", time.time() - t0)
+                    t0 = time.time()
+                    self.state.setdefault("loss", {})[str(r)] = float(np.mean(losses[-50:]))
+                    self._save_latest()
+                    self._save_state()
+                if time.time() > deadline:
+                    done = self.state["step"] >= total
+                    break
+        self._add_wall("train", time.time() - t0)
+        if losses:
+            self.state.setdefault("loss", {})[str(r)] = float(np.mean(losses[-50:]))
+        return done
+
+    def run(self) -> Path:
+        a = self.args
+        self.setup()
+        deadline = time.time() + (a.max_minutes * 60 if a.max_minutes else float("inf"))
+        while self.state["round"] <= a.dagger_rounds:
+            r = self.state["round"]
+            if self.state["phase"] == "collect":
+                self.collect(r)
+                self.state["phase"], self.state["step"] = "train", 0
+                self._save_state()
+                if a.collect_only:
+                    tqdm.write("collected; continue with --resume")
+                    return self.out / "data"
+            if not self.train_round(r, deadline):
+                tqdm.write(f"time budget reached in round {r} at step {self.state['step']}")
+                break
+            self.state["round"], self.state["phase"], self.state["step"] = r + 1, "collect", 0
+            self._save_latest()
+            self._save_state()
+            if time.time() > deadline:
+                tqdm.write("time budget reached")
+                break
+        if a.eval_episodes:
+            t0 = time.time()
+            eps = select_episodes(self.world, "val_unseen", a.eval_episodes, None)
+            agent = LMNavAgent(self.model.eval(), seed=a.seed)
+            self.state["val_unseen_sr"] = evaluate_agent(
+                agent, self.world, eps, self.model.config.frame_size
+            )
+            self.state["val_unseen_episodes"] = len(eps)
+            self._add_wall("eval", time.time() - t0)
+            tqdm.write(f"val_unseen success {self.state['val_unseen_sr']:.3f} on {len(eps)}")
+        info = self.training_info() | {
+            "val_unseen_sr": self.state.get("val_unseen_sr"),
+            "loss": self.state.get("loss"),
+        }
+        save_checkpoint(self.model, self.out / "final", training=info)
+        self._save_state()
+        return self.out / "final"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m policies.lm_agent.train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", required=True, help="run folder (data, latest weights, state)")
+    p.add_argument("--world", choices=WORLDS, default="benchmark")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default=None, help="default: cuda if available, else cpu")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget")
+    p.add_argument(
+        "--collect-only",
+        action="store_true",
+        help="collect round 0's data and exit (train later with --resume)",
+    )
+    g = p.add_argument_group("data")
+    g.add_argument("--episodes", type=int, default=300, help="oracle-driven episodes (round 0)")
+    g.add_argument("--episodes-pool", type=int, default=None, help="train episodes to draw from")
+    g.add_argument(
+        "--max-path-m",
+        type=float,
+        default=None,
+        help="difficulty: keep train episodes whose reference path is at most this",
+    )
+    g.add_argument("--dagger-rounds", type=int, default=2)
+    g.add_argument("--dagger-episodes", type=int, default=100)
+    g.add_argument(
+        "--dagger-max-steps",
+        type=int,
+        default=None,
+        help="cap agent-driven episodes at this many steps",
+    )
+    g.add_argument("--shadow-frame-size", type=int, default=16)
+    g.add_argument("--max-steps", type=int, default=None, help="env step cap (world default)")
+    g.add_argument("--eval-episodes", type=int, default=0, help="val_unseen episodes at the end")
+    o = p.add_argument_group("optimisation")
+    o.add_argument("--steps", type=int, default=2000, help="training steps of round 0")
+    o.add_argument("--dagger-steps", type=int, default=1000, help="training steps per round > 0")
+    o.add_argument("--lr", type=float, default=1e-3)
+    o.add_argument("--dagger-lr", type=float, default=5e-4)
+    o.add_argument("--batch-episodes", type=int, default=8)
+    o.add_argument("--per-episode", type=int, default=4)
+    o.add_argument("--save-every", type=int, default=200)
+    m = p.add_argument_group("model (LMAgentConfig)")
+    d = LMAgentConfig()
+    m.add_argument("--frame-size", type=int, default=d.frame_size)
+    m.add_argument("--max-history", type=int, default=d.max_history)
+    m.add_argument("--d-model", type=int, default=d.d_model)
+    m.add_argument("--n-layer", type=int, default=d.n_layer)
+    m.add_argument("--n-head", type=int, default=d.n_head)
+    m.add_argument("--turn-unit", type=int, default=d.turn_unit)
+    m.add_argument("--max-repeat", type=int, default=d.max_repeat)
+    m.add_argument("--dropout", type=float, default=d.dropout)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    try:
+        final = Trainer(args).run()
+    except (ConfigError, CheckpointError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"checkpoint: {final}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
