@@ -90,3 +90,13 @@ def test_flowdec_in_the_harness_is_seeded_per_episode(one_thread, tmp_path):
     for r in forward.values():
         assert r["decorruptor_calls"] == r["frames"] and r["decorruptor_ms_median"] > 0
         assert r["decorruptor_seed"] is not None and np.isfinite(r["warp_error"])
+
+
+def test_one_decorruptor_under_two_arm_names(tmp_path):
+    from evaluation.harness.components import build_decorruptor
+
+    cfg = fake_config(
+        decorruptors=("none", "nlm", "nlm#strong"), decorruptor_kwargs={"nlm#strong": {"h": 30.0}}
+    )
+    assert build_decorruptor("nlm#strong", cfg).config.h == 30.0
+    assert build_decorruptor("nlm", cfg).config.h != 30.0

@@ -52,13 +52,18 @@ def load_builtin_decorruptors() -> list[str]:
 def build_decorruptor(name: str, config: EvalConfig) -> Decorruptor:
     """A decorruptor by registered name or import path, with ``config.decorruptor_kwargs[name]``.
 
-    ``device`` is passed when the factory accepts it and the kwargs do not set it.
+    ``name#label`` builds ``name`` under another arm name, so one decorruptor can run with two
+    settings (e.g. ``flowdec#5steps`` with ``decorruptor_kwargs={"flowdec#5steps": {"steps": 5}}``).
+    ``config.device`` is passed when the factory names a ``device`` parameter and the kwargs do
+    not set it; factories taking ``**overrides`` (FlowDec's) get it from their kwargs
+    (``--decorruptor-arg flowdec.device=cuda``).
     """
     if name == UNWRAPPED:
         raise ConfigError("the unwrapped arm has no decorruptor")
-    if ":" not in name and name not in DECORRUPTORS:
+    base = name.split("#", 1)[0]
+    if ":" not in base and base not in DECORRUPTORS:
         load_builtin_decorruptors()  # imports torch: only when the name is not known yet
-    factory = DECORRUPTORS.resolve(name)
+    factory = DECORRUPTORS.resolve(base)
     kwargs = dict(config.decorruptor_kwargs.get(name, {}))
     if "device" not in kwargs and _takes_named(factory, "device"):
         kwargs["device"] = config.device
