@@ -1,0 +1,1 @@
+"""Training scripts (``flowdec train-codec``, ``flowdec train-flow``, ...) and their data."""
