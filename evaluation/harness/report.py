@@ -440,9 +440,9 @@ def _strip_records(data: ReportData, corruption: str, severity: int) -> list[dic
 def figure_strip(data: ReportData, run_dir: Path, cs: tuple[str, int], path: Path) -> Path | None:
     """Rows: the clean frame, then per method the corrupted frame it got and the decorrupted
     frame the agent saw, at evenly spaced steps of the saved episode."""
-    recs = _strip_records(data, *cs)
+    recs = [r for r in _strip_records(data, *cs) if (run_dir / r["frames_file"]).is_file()]
     if not recs:
-        return None
+        return None  # no saved frames (or a copy of the run without its frames/ folder)
     plt = _plt()
     rows: list[tuple[str, np.ndarray]] = []
     for r in recs:
