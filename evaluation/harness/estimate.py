@@ -12,6 +12,7 @@ import numpy as np
 from evaluation.harness.config import CLEAN, UNWRAPPED, EvalConfig
 from evaluation.harness.runner import RunContext, corruption_schedule
 from evaluation.harness.units import Unit
+from flowdec.actions import AtomicAction
 
 #: Extra steps on top of the reference path's forward steps (turns, detours, STOP).
 TURN_OVERHEAD = 1.4
@@ -25,6 +26,7 @@ class TimeEstimate:
     steps_per_episode: float
     max_steps: int | None
     env_s: float
+    warp_s: float
     agent_s: float
     corrupt_s: float
     decorruptor_s: dict[str, float]
@@ -41,9 +43,11 @@ class TimeEstimate:
         )
         return (
             f"{self.units} episodes to run, ~{self.steps_per_episode:.0f} steps each; per step: "
-            f"env {1000 * self.env_s:.1f} ms, agent {1000 * self.agent_s:.1f} ms, corruption "
+            f"env {1000 * self.env_s:.1f} ms, warp error {1000 * self.warp_s:.1f} ms, agent "
+            f"{1000 * self.agent_s:.1f} ms, corruption "
             f"{1000 * self.corrupt_s:.1f} ms, decorruptor ms: {dec}. Estimated "
-            f"{fmt_duration(self.expected_s)} on {self.workers} worker(s){worst}."
+            f"{fmt_duration(self.expected_s)} on {self.workers} worker(s){worst} (start-up and "
+            "a busy machine come on top)."
         )
 
 
@@ -82,12 +86,21 @@ def estimate_run(
         steps = min(steps, cap)
     obs = env.reset(episodes[0])
     frame = obs["rgb"]
-    from flowdec.actions import AtomicAction
 
     def env_step() -> None:
+        if env.episode_over:  # a tiny step cap: start again
+            env.reset(episodes[0])
         env.step(AtomicAction.turn("left", config.turn_unit))
 
     env_s = _timed(env_step, repeats)
+    warp_s = 0.0
+    if config.warp_error:
+        from evaluation.harness.runner import _warp_pair
+
+        obs = env.reset(episodes[0])
+        nxt = env.step(AtomicAction.FORWARD_25)
+        K = np.asarray(env.intrinsics, dtype=np.float64)
+        warp_s = _timed(lambda: _warp_pair(frame, nxt["rgb"], obs, nxt, K), repeats)
     agent = ctx.get_agent()
     agent.reset()
     agent_obs = {"rgb": frame, "instruction": dict(obs["instruction"])}
@@ -106,7 +119,7 @@ def estimate_run(
         dec_s[name] = _timed(lambda d=dec: d.decorrupt(frame, None), repeats)
     per_unit = []
     for u in units:
-        per_step = env_s + agent_s + dec_s.get(u.arm.decorruptor, 0.0)
+        per_step = env_s + warp_s + agent_s + dec_s.get(u.arm.decorruptor, 0.0)
         per_step += corrupt_s if u.arm.corruption != CLEAN else 0.0
         per_unit.append(per_step)
     total = float(sum(per_unit))
@@ -118,6 +131,7 @@ def estimate_run(
         steps_per_episode=steps,
         max_steps=cap if isinstance(cap, int) else None,
         env_s=env_s,
+        warp_s=warp_s,
         agent_s=agent_s,
         corrupt_s=corrupt_s,
         decorruptor_s=dec_s,
