@@ -237,23 +237,45 @@ def _make_stock_env(gymnasium, env_id: str, frame_size: int):
 def collected_frames(
     directory: str | Path, max_frames: int | None = None, seed: int = 0, progress: bool = True
 ) -> np.ndarray:
-    """Frames (N, H, W, 3) uint8 from collected pairs (both the current and previous frame)."""
-    from evaluation.collect import iter_pairs
+    """Frames (N, H, W, 3) uint8 of a collection made by ``flowdec collect``.
 
+    Reads each shard's distinct frames (a frame is the current of one pair and the previous of the
+    next), spreading ``max_frames`` evenly over the shards so that every scene contributes. A
+    folder that is not in that layout is read through ``evaluation.collect.iter_pairs``.
+    """
+    from evaluation.collect import iter_pairs, read_manifest, read_shard
+
+    rng = np.random.default_rng(seed)
+    try:
+        manifest = read_manifest(directory)
+        shards = [Path(directory) / s["file"] for s in manifest["shards"]]
+    except Exception:  # not the shard layout: stream the pairs
+        shards = []
     frames: list[np.ndarray] = []
-    bar = tqdm(desc=f"read {directory}", disable=not progress, leave=False)
-    for pair in iter_pairs(directory, seed=seed):
-        for f in (pair.current, pair.previous):
+    if shards:
+        per_shard = None if max_frames is None else max(1, -(-max_frames // len(shards)))
+        for path in tqdm(shards, desc=f"read {directory}", disable=not progress, leave=False):
+            f = read_shard(path)["frames"]
+            if per_shard is not None and len(f) > per_shard:
+                f = f[np.sort(rng.choice(len(f), per_shard, replace=False))]
+            frames.append(np.ascontiguousarray(f))
+        out = np.concatenate(frames) if frames else np.empty((0, 1, 1, 3), np.uint8)
+        if max_frames is not None:
+            out = out[:max_frames]
+    else:
+        bar = tqdm(desc=f"read {directory}", disable=not progress, leave=False)
+        for pair in iter_pairs(directory, seed=seed):
+            for f in (pair.current, pair.previous):
+                if max_frames is None or len(frames) < max_frames:
+                    frames.append(f)
+            bar.update(1)
             if max_frames is not None and len(frames) >= max_frames:
                 break
-            frames.append(f)
-        bar.update(1)
-        if max_frames is not None and len(frames) >= max_frames:
-            break
-    bar.close()
-    if not frames:
-        raise FrameError(f"no frame pairs found in {directory}")
-    return np.stack(frames)
+        bar.close()
+        out = np.stack(frames) if frames else np.empty((0, 1, 1, 3), np.uint8)
+    if not len(out):
+        raise FrameError(f"no frames found in {directory}")
+    return out
 
 
 def iter_folder_images(folder: str | Path) -> Iterator[Path]:

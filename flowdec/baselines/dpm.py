@@ -1,0 +1,226 @@
+"""A Dec-DPM-style baseline: a conditional latent diffusion decorruptor, frame by frame.
+
+The paper's main competitor class (Decorruptor-DPM): the same latent space (FlowDec's codec) and
+the same U-Net (:class:`flowdec.velocity.VelocityNet`, whose ``[z_t, z_cur, diff]`` input takes the
+noisy latent and the corrupted latent, with ``diff`` zero and the action id 0 -- no temporal
+context), trained as an epsilon-prediction diffusion model with diffusers' ``DDPMScheduler`` on the
+same synthetic corruptions as FlowDec, and sampled with ``DDIMScheduler`` (eta 0) in 5 steps from
+seeded Gaussian noise.
+
+Checkpoint folder: ``dpm_config.json`` (a :class:`DPMConfig`), ``unet.safetensors`` and the codec in
+``codec/``; nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from flowdec.actions import AtomicAction
+from flowdec.checkpoint import load_module_state, read_json, save_module_state, write_json
+from flowdec.codec import LatentCodec, frames_to_tensor, tensor_to_frames
+from flowdec.decorruptor import Decorruptor
+from flowdec.errors import CheckpointError, ConfigError
+from flowdec.velocity import VelocityNet, VelocityNetConfig
+
+DPM_FORMAT = "flowdec-dec-dpm"
+DPM_FORMAT_VERSION = 1
+CONFIG_NAME = "dpm_config.json"
+WEIGHTS_NAME = "unet.safetensors"
+CODEC_SUBDIR = "codec"
+
+
+@dataclass(frozen=True)
+class DPMConfig:
+    """Diffusion settings and the U-Net of :class:`DPMModel`.
+
+    Attributes:
+        unet: the U-Net (FlowDec's velocity-net config, so both have the same size).
+        num_train_timesteps: diffusion steps of the DDPM training schedule.
+        beta_schedule: diffusers beta schedule name.
+        num_inference_steps: DDIM steps at inference (5, as the paper's comparison).
+        seed: seed of the initial noise of every frame.
+    """
+
+    unet: VelocityNetConfig = field(default_factory=lambda: VelocityNetConfig(latent_channels=8))
+    num_train_timesteps: int = 1000
+    beta_schedule: str = "squaredcos_cap_v2"
+    num_inference_steps: int = 5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.num_train_timesteps < 2:
+            raise ConfigError(f"num_train_timesteps must be >= 2, got {self.num_train_timesteps}")
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise ConfigError(
+                f"num_inference_steps must be in 1..{self.num_train_timesteps}, "
+                f"got {self.num_inference_steps}"
+            )
+        if self.beta_schedule not in ("linear", "scaled_linear", "squaredcos_cap_v2"):
+            raise ConfigError(f"unknown beta_schedule {self.beta_schedule!r}")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["unet"] = self.unet.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DPMConfig:
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown DPMConfig fields: {sorted(unknown)}")
+        if "unet" in d:
+            d["unet"] = VelocityNetConfig.from_dict(d["unet"])
+        return cls(**d)
+
+
+class DPMModel(nn.Module):
+    """Epsilon prediction eps_theta(z_k, k, z_cor) with FlowDec's U-Net; latents (B, C, h, w)."""
+
+    def __init__(self, config: DPMConfig | None = None, seed: int | None = 0) -> None:
+        super().__init__()
+        self.config = config or DPMConfig()
+        self.net = VelocityNet(self.config.unet, seed=seed)
+
+    def forward(
+        self, z_k: torch.Tensor, timesteps: torch.Tensor, z_cor: torch.Tensor
+    ) -> torch.Tensor:
+        """Predicted noise (B, C, h, w) at integer diffusion ``timesteps`` (B,) or scalar."""
+        b = z_k.shape[0]
+        t = torch.as_tensor(timesteps, device=z_k.device).float().reshape(-1).expand(b)
+        # VelocityNet multiplies t by time_scale: feed k / time_scale so the embedding sees k
+        t = t / self.config.unet.time_scale
+        ids = torch.zeros(b, dtype=torch.long, device=z_k.device)
+        return self.net(z_k, t, z_cor, None, ids)
+
+    def train_scheduler(self):
+        from diffusers import DDPMScheduler
+
+        c = self.config
+        return DDPMScheduler(
+            num_train_timesteps=c.num_train_timesteps,
+            beta_schedule=c.beta_schedule,
+            prediction_type="epsilon",
+            clip_sample=False,
+        )
+
+    def sample_scheduler(self):
+        from diffusers import DDIMScheduler
+
+        c = self.config
+        s = DDIMScheduler(
+            num_train_timesteps=c.num_train_timesteps,
+            beta_schedule=c.beta_schedule,
+            prediction_type="epsilon",
+            clip_sample=False,
+            set_alpha_to_one=True,
+            timestep_spacing="trailing",  # the first step starts at the last (pure noise) step
+        )
+        s.set_timesteps(c.num_inference_steps)
+        return s
+
+    def loss(
+        self, z_clean: torch.Tensor, z_cor: torch.Tensor, generator: torch.Generator, scheduler=None
+    ) -> torch.Tensor:
+        """Epsilon-MSE of the DDPM objective on a batch of clean / corrupted latents."""
+        scheduler = scheduler or self.train_scheduler()
+        b = z_clean.shape[0]
+        noise = torch.randn(z_clean.shape, generator=generator).to(z_clean)
+        k = torch.randint(0, self.config.num_train_timesteps, (b,), generator=generator)
+        z_k = scheduler.add_noise(z_clean, noise, k.to(z_clean.device))
+        return torch.mean((self(z_k, k.to(z_clean.device), z_cor) - noise) ** 2)
+
+    @torch.no_grad()
+    def sample(self, z_cor: torch.Tensor, seed: int | None = None) -> torch.Tensor:
+        """DDIM (eta 0) from seeded noise, conditioned on z_cor (B, C, h, w); returns (B, C, h, w).
+
+        Each sample's noise is drawn from its own generator seeded with ``seed`` (default the
+        config's), so a frame's result does not depend on its batch neighbours.
+        """
+        seed = self.config.seed if seed is None else seed
+        shape = z_cor.shape[1:]
+        z = torch.stack(
+            [torch.randn(shape, generator=torch.Generator().manual_seed(seed)) for _ in z_cor]
+        ).to(z_cor)
+        sched = self.sample_scheduler()
+        z = z * sched.init_noise_sigma
+        for k in sched.timesteps:
+            eps = self(z, k.to(z.device), z_cor)
+            z = sched.step(eps, k, z, eta=0.0).prev_sample
+        return z
+
+
+class DecDPM(Decorruptor):
+    """Decorruptor: encode the corrupted frame, sample the clean latent with DDIM, decode.
+
+    No temporal state: every frame is restored on its own (the action is ignored).
+    """
+
+    name = "dec-dpm"
+
+    def __init__(
+        self, model: DPMModel, codec: LatentCodec, device: str | torch.device = "cpu"
+    ) -> None:
+        if model.config.unet.latent_channels != codec.latent_channels:
+            raise ConfigError(
+                f"DPM U-Net expects {model.config.unet.latent_channels} latent channels, the "
+                f"codec gives {codec.latent_channels}"
+            )
+        self.model = model.to(device).eval()
+        self.codec = codec.to(device).eval()
+        self.device = torch.device(device)
+
+    @torch.no_grad()
+    def decorrupt_batch(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 frames (B, H, W, 3) -> restored uint8 frames (B, H, W, 3)."""
+        x = frames_to_tensor(frames).to(self.device)
+        z = self.model.sample(self.codec.encode(x))
+        return tensor_to_frames(self.codec.decode(z))
+
+    def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
+        return self.decorrupt_batch(frame[None])[0]
+
+    # -- checkpoints
+    def save_pretrained(self, folder: str | Path) -> Path:
+        """Write ``dpm_config.json``, ``unet.safetensors`` and ``codec/``."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        save_module_state(self.model.net, folder / WEIGHTS_NAME)
+        self.codec.save_pretrained(folder / CODEC_SUBDIR)
+        write_json(
+            folder / CONFIG_NAME,
+            {
+                "format": DPM_FORMAT,
+                "format_version": DPM_FORMAT_VERSION,
+                "config": self.model.config.to_dict(),
+            },
+        )
+        return folder
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path, device: str | torch.device = "cpu") -> DecDPM:
+        """Load a folder written by :meth:`save_pretrained`; bad files raise CheckpointError."""
+        folder = Path(folder)
+        meta = read_json(folder / CONFIG_NAME)
+        if meta.get("format") != DPM_FORMAT:
+            raise CheckpointError(f"{folder / CONFIG_NAME} is not a {DPM_FORMAT} config")
+        if meta.get("format_version") != DPM_FORMAT_VERSION:
+            raise CheckpointError(
+                f"{folder / CONFIG_NAME} has format_version {meta.get('format_version')}, "
+                f"this FlowDec reads {DPM_FORMAT_VERSION}"
+            )
+        try:
+            config = DPMConfig.from_dict(meta["config"])
+        except (KeyError, TypeError, ConfigError) as exc:
+            raise CheckpointError(f"{folder / CONFIG_NAME} is invalid: {exc}") from exc
+        model = DPMModel(config, seed=None)
+        load_module_state(model.net, folder / WEIGHTS_NAME)
+        codec = LatentCodec.from_pretrained(folder / CODEC_SUBDIR)
+        return cls(model, codec, device=device)
