@@ -44,7 +44,7 @@ def test_report_writes_tables_and_figures(run_dir):
     assert "Recovery ratio (SR_dec - SR_cor) / (SR_clean - SR_cor) per corruption" in text
     figures = report.parent / "figures"
     names = {p.name for p in figures.glob("*.png")}
-    assert {"sr_bars.png", "trajectories.png", "strip_fog_3.png"} <= names
+    assert {"sr_bars.png", "warp_bars.png", "trajectories.png", "strip_fog_3.png"} <= names
     for p in figures.glob("*.png"):
         assert p.read_bytes()[:8] == PNG and p.stat().st_size > 2000
         assert f"figures/{p.name}" in text

@@ -427,6 +427,40 @@ def figure_sr_bars(data: ReportData, path: Path) -> Path:
     return path
 
 
+def figure_warp_bars(data: ReportData, path: Path) -> Path | None:
+    """Grouped bars: mean warp error per condition, one bar per method (95% CI error bars)."""
+    if not any(s.warp_error for s in data.summaries.values()):
+        return None
+    plt = _plt()
+    conds = data.conditions
+    width = 0.8 / max(1, len(data.methods))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(conds) + 2), 3.4))
+    x = np.arange(len(conds))
+    for i, m in enumerate(data.methods):
+        means, err = [], []
+        for cs in conds:
+            s = data.get(m, *cs)
+            e = s.warp_error if s else None
+            means.append(e.mean if e else np.nan)
+            err.append(e.half_width if e and math.isfinite(e.half_width) else 0)
+        ax.bar(
+            x + (i - (len(data.methods) - 1) / 2) * width,
+            means,
+            width,
+            yerr=err,
+            capsize=2,
+            label=method_label(m),
+        )
+    ax.set_xticks(x, [data.label(cs) for cs in conds], rotation=30, ha="right")
+    ax.set_ylabel("warp error (lower is better)")
+    ax.set_title("Temporal consistency of the frames the agent saw")
+    ax.legend(fontsize=8, ncol=min(4, len(data.methods)))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _strip_records(data: ReportData, corruption: str, severity: int) -> list[dict[str, Any]]:
     out = []
     for m in data.methods:
@@ -543,6 +577,9 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
 
     figs: list[tuple[str, Path]] = []
     figs.append(("Success rate per condition", figure_sr_bars(data, figures / "sr_bars.png")))
+    warp_png = figure_warp_bars(data, figures / "warp_bars.png")
+    if warp_png:
+        figs.append(("Warp error per condition", warp_png))
     strip_conds = data.corrupted or data.conditions
     for cs in strip_conds:
         name = f"strip_{cs[0]}_{cs[1]}.png"
