@@ -224,3 +224,18 @@ class DecDPM(Decorruptor):
         load_module_state(model.net, folder / WEIGHTS_NAME)
         codec = LatentCodec.from_pretrained(folder / CODEC_SUBDIR)
         return cls(model, codec, device=device)
+
+
+#: where a trained default Dec-DPM-style baseline ships (if one was trained)
+DEFAULT_DPM_DIR = Path(__file__).resolve().parent.parent / "pretrained" / "dec-dpm-128"
+
+
+def load_dec_dpm(path: str | Path | None = None, device: str | torch.device = "cpu") -> DecDPM:
+    """Registry factory: the Dec-DPM-style baseline from ``path`` (default: the shipped one)."""
+    folder = Path(path) if path is not None else DEFAULT_DPM_DIR
+    if not folder.is_dir():
+        raise CheckpointError(
+            f"no Dec-DPM checkpoint at {folder}; train one with "
+            "`python -m flowdec.training.train_dpm --data data/pairs-train --out DIR`"
+        )
+    return DecDPM.from_pretrained(folder, device=device)

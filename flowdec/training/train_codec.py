@@ -282,8 +282,10 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     step, log, wall_before = 0, [], 0.0
+    commands = [command_line()]
     if args.resume and (ckpt / "trainer.json").is_file():
         extra = load_training_state(ckpt, opt, rng, gen)
+        commands = list(extra.get("commands", [])) + commands
         step, log, wall_before = (
             int(extra["step"]),
             list(extra.get("log", [])),
@@ -296,7 +298,14 @@ def run(args: argparse.Namespace) -> int:
         save_training_state(
             ckpt,
             opt,
-            {"step": step, "log": log, "wall_s": wall_before + time.time() - t_start},
+            {
+                "step": step,
+                "log": log,
+                "wall_s": wall_before + time.time() - t_start,
+                "commands": commands,
+                "data": bank.sources,
+                "num_train_frames": int(len(bank.train)),
+            },
             rng,
             gen,
         )
@@ -355,10 +364,18 @@ def run(args: argparse.Namespace) -> int:
     codec.save_pretrained(out)
     final = {name: evaluate(codec, frames, mean_frame) for name, frames in bank.val.items()}
     write_model_card(
-        out, args, codec, bank, log, final, wall_before + time.time() - t_start, device
+        out, args, codec, bank, log, final, wall_before + time.time() - t_start, device, commands
     )
     print(json.dumps({"out": str(out), "shift": shift, "scaling_factor": scale, "final": final}))
     return 0
+
+
+def command_line() -> str:
+    """This process's command line as a ``flowdec train-codec ...`` string."""
+    argv = sys.argv[1:]
+    if argv[:1] == ["train-codec"]:
+        argv = argv[1:]
+    return "flowdec train-codec " + " ".join(argv)
 
 
 def write_model_card(
@@ -370,6 +387,7 @@ def write_model_card(
     final: dict,
     wall_s: float,
     device: torch.device,
+    commands: list[str],
 ) -> None:
     """``training.json`` (everything) and ``README.md`` (the human summary) beside the weights."""
     hw = {
@@ -380,8 +398,8 @@ def write_model_card(
         "torch": torch.__version__,
     }
     info = {
-        "command": "flowdec train-codec "
-        + " ".join(sys.argv[2:] if sys.argv[1:2] == ["train-codec"] else sys.argv[1:]),
+        "command": commands[-1],
+        "commands": commands,
         "args": {k: v for k, v in vars(args).items() if not k.startswith("_")},
         "data": bank.sources,
         "num_train_frames": int(len(bank.train)),
@@ -406,7 +424,7 @@ def write_model_card(
         f"{c.latent_channels}x{side}x{side}. {codec.num_parameters():,} parameters. "
         f"Latents z = (mean - {c.shift:.4f}) * {c.scaling_factor:.4f}.",
         "",
-        f"Trained with `{info['command']}`",
+        "Trained with " + " then ".join(f"`{c}`" for c in commands),
         f"on {len(bank.train)} frames ({bank.sources}), {args.steps} steps of batch "
         f"{args.batch_size}, {wall_s / 60:.1f} min on {hw['device']} "
         f"({hw['cuda'] or hw['cpu']}, {hw['torch_threads']} threads).",
