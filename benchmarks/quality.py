@@ -80,7 +80,7 @@ def corrupt_all(frames: np.ndarray, name: str, severity: int, seed: int) -> np.n
 
 
 def run_flowdec(fd: FlowDec, prev: np.ndarray, cur: np.ndarray, acts, chunk: int, temporal: bool):
-    outs, c3, fused = [], 0, 0
+    outs, c3, fused, ws, wts = [], 0, 0, [], []
     fd.reset(seed=0)
     for lo in range(0, len(cur), chunk):
         ids = list(range(lo, min(lo + chunk, len(cur))))
@@ -89,10 +89,16 @@ def run_flowdec(fd: FlowDec, prev: np.ndarray, cur: np.ndarray, acts, chunk: int
             r = fd.restore_batch(cur[ids], [acts[i] for i in ids], ids)
             c3 += sum(s.c3_ran for s in r.stats)
             fused += sum(s.fused for s in r.stats)
+            ws += [s.w for s in r.stats if s.w is not None]
+            wts += [s.w_tilde for s in r.stats if s.w_tilde is not None]
         else:
             r = fd.restore_batch(cur[ids], [None] * len(ids), ids)
         outs.append(r.frames)
-    return np.concatenate(outs), c3, fused
+    w_stats = {
+        "w_median": round(float(np.median(ws)), 3) if ws else None,
+        "w_tilde_median": round(float(np.median(wts)), 3) if wts else None,
+    }
+    return np.concatenate(outs), c3, fused, w_stats
 
 
 def main(argv=None) -> int:
@@ -144,12 +150,12 @@ def main(argv=None) -> int:
             ),
             cur,
         ).mean()
-        out_c1, _, _ = run_flowdec(c1, cp, cc, acts, args.chunk, temporal=False)
+        out_c1, _, _, _ = run_flowdec(c1, cp, cc, acts, args.chunk, temporal=False)
         row["flowdec-c1"] = psnr_batch(out_c1, cur).mean()
-        out_full, n3, nf = run_flowdec(full, cp, cc, acts, args.chunk, temporal=True)
+        out_full, n3, nf, w_stats = run_flowdec(full, cp, cc, acts, args.chunk, temporal=True)
         row["flowdec"] = psnr_batch(out_full, cur).mean()
         table[cond] = {k: round(float(v), 2) for k, v in row.items()}
-        extra[cond] = {"nlm_h": best_h, "c3_ran": n3, "fused": nf, "pairs": len(cur)}
+        extra[cond] = {"nlm_h": best_h, "c3_ran": n3, "fused": nf, "pairs": len(cur), **w_stats}
         print(f"{cond}: {table[cond]} {extra[cond]}", flush=True)
 
     methods = list(next(iter(table.values())))

@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         codec_dir, out = Path(args.codec), Path(args.out)
     codec = LatentCodec.from_pretrained(codec_dir, device=args.device)
     cents = build_centroids(
-        _iter_all(args.data, args.seed),
+        _iter_all(args.data, args.seed, args.max_pairs),
         codec,
         max_pairs=args.max_pairs,
         device=args.device,

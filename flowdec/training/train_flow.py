@@ -699,13 +699,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
-def _iter_all(dirs: list[str], seed: int) -> Iterable[FramePair]:
-    from evaluation.collect import iter_pairs
+def _iter_all(dirs: list[str], seed: int, max_pairs: int | None = None) -> Iterable[FramePair]:
+    """Pairs of every collection in ``dirs``, shuffled by ``seed``.
 
-    for i, d in enumerate(dirs):
+    With ``max_pairs`` below the collections' size, each pair is kept with probability
+    ~1.1 max_pairs / total, so a subset spans every shard (scene) instead of the first few.
+    """
+    from evaluation.collect import iter_pairs, read_manifest
+
+    for d in dirs:
         if not Path(d).is_dir():
             raise ConfigError(f"--data {d} is not a folder")
-        yield from iter_pairs(d, seed=seed + i)
+    total = sum(int(read_manifest(d).get("pairs", 0)) for d in dirs)
+    keep = 1.0 if not max_pairs or total <= max_pairs else min(1.0, 1.1 * max_pairs / total)
+    rng = np.random.default_rng(seed)
+    for i, d in enumerate(dirs):
+        for pair in iter_pairs(d, seed=seed + i):
+            if keep >= 1.0 or rng.random() < keep:
+                yield pair
 
 
 def resolve_device(name: str) -> torch.device:
@@ -749,7 +760,7 @@ def run(args: argparse.Namespace) -> int:
     )
     corruptor = default_corruptor(args.seed)
     data = encode_pairs(
-        _iter_all(args.data, args.seed),
+        _iter_all(args.data, args.seed, args.max_pairs),
         codec,
         corruptor,
         cfg.aug_variants,
