@@ -226,3 +226,23 @@ def test_trainer_reduces_error_and_resumes(tmp_path, one_thread):
     assert train_codec.run(_train_args(tmp_path, images, steps=85, resume=True)) == 0
     card = json.loads((out / "training.json").read_text())
     assert card["log"][-1]["step"] == 85
+
+
+def test_frame_sources(tmp_path):
+    import cv2
+
+    from flowdec.training import frames as sources
+
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), rng.integers(0, 256, (20, 30, 3), dtype=np.uint8))
+    f = sources.folder_frames(tmp_path, frame_size=16)
+    assert f.shape == (3, 16, 16, 3) and f.dtype == np.uint8
+    with pytest.raises(FrameError):
+        sources.folder_frames(tmp_path / "missing")
+    kw = dict(frame_size=32, envs=("MiniWorld-OneRoom-v0",), progress=False)
+    a = sources.miniworld_frames(6, seed=1, textures=("concrete", "wood"), **kw)
+    b = sources.miniworld_frames(6, seed=1, textures=("concrete", "wood"), **kw)
+    assert a.shape == (6, 32, 32, 3) and a.dtype == np.uint8 and a.std() > 1
+    assert np.array_equal(a, b)  # seeded
+    assert not set(sources.HELDOUT_TEXTURES) - set(sources.texture_names())
