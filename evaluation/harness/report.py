@@ -49,6 +49,8 @@ SHORT = {
     CLEAN: "Clean",
 }
 METHOD_NAMES = {UNWRAPPED: "unwrapped", "identity": "identity (adapter)"}
+#: Frames per row of a strip figure (evenly spaced along the saved episode).
+STRIP_COLUMNS = 6
 #: The method the latency ratios divide by, first one present.
 REFERENCE_METHODS = ("flowdec", "flowdec-c1")
 
@@ -490,7 +492,11 @@ def figure_strip(data: ReportData, run_dir: Path, cs: tuple[str, int], path: Pat
         else:
             rows.append((f"{data.label(cs)} ({label} path)", frames["corrupted"]))
             rows.append((f"-> {label}", frames["seen"]))
-    cols = max(len(f) for _, f in rows)
+    cols = min(STRIP_COLUMNS, max(len(f) for _, f in rows))
+    rows = [
+        (label, f[np.linspace(0, len(f) - 1, min(cols, len(f))).round().astype(int)])
+        for label, f in rows
+    ]
     fig, axes = plt.subplots(
         len(rows), cols, figsize=(1.3 * cols + 1.6, 1.3 * len(rows) + 0.3), squeeze=False
     )
@@ -508,7 +514,7 @@ def figure_strip(data: ReportData, run_dir: Path, cs: tuple[str, int], path: Pat
         f"Frames along episode {recs[0]['episode_id']} ({recs[0]['scene_id']})", fontsize=9
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=72)
     plt.close(fig)
     return path
 
