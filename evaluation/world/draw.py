@@ -47,31 +47,62 @@ def draw(out: str, episode_index: int = 0, frame_size: int = 224, split: str = "
     ax = fig.add_subplot(gs[:, 2:])
     x0, x1, z0, z1 = scene.bounds
     nav = np.where(grid.navigable, 0.93, 1.0)
-    ax.imshow(nav, cmap="gray", vmin=0, vmax=1, origin="upper",
-              extent=(grid.origin[0], grid.origin[0] + grid.shape[1] * grid.cell_size,
-                      grid.origin[1] + grid.shape[0] * grid.cell_size, grid.origin[1]))
+    ax.imshow(
+        nav,
+        cmap="gray",
+        vmin=0,
+        vmax=1,
+        origin="upper",
+        extent=(
+            grid.origin[0],
+            grid.origin[0] + grid.shape[1] * grid.cell_size,
+            grid.origin[1] + grid.shape[0] * grid.cell_size,
+            grid.origin[1],
+        ),
+    )
     for room in scene.rooms:
         if not room.is_corridor:
-            ax.text(*room.center, f"{room.name}\nroom", ha="center", va="center", fontsize=8,
-                    color="0.45")
-    for (a, b) in scene.wall_segments():
+            ax.text(
+                *room.center,
+                f"{room.name}\nroom",
+                ha="center",
+                va="center",
+                fontsize=8,
+                color="0.45",
+            )
+    for a, b in scene.wall_segments():
         ax.plot([a[0], b[0]], [a[1], b[1]], color="k", lw=2)
     for o in scene.objects:
         color = o.color if o.color and o.color != "grey" else ("0.5" if o.color else "tab:brown")
         ax.add_patch(patches.Circle(o.position, o.radius, color=color, alpha=0.8))
-        ax.text(o.position[0], o.position[1] - o.radius - 0.15, o.name, fontsize=7,
-                ha="center")
+        ax.text(o.position[0], o.position[1] - o.radius - 0.15, o.name, fontsize=7, ha="center")
     ref = np.array(episode.reference_path)[:, [0, 2]]
     ax.plot(ref[:, 0], ref[:, 1], "-", color="tab:blue", lw=2.5, label="reference path")
-    ax.plot(agent_path[:, 0], agent_path[:, 1], ":", color="tab:orange", lw=2,
-            label="oracle follower")
+    ax.plot(
+        agent_path[:, 0], agent_path[:, 1], ":", color="tab:orange", lw=2, label="oracle follower"
+    )
     sx, _, sz = episode.start_position
     h = episode.start_heading
-    ax.arrow(sx, sz, -0.6 * math.sin(h), -0.6 * math.cos(h), width=0.08, color="tab:green",
-             length_includes_head=True)
+    ax.arrow(
+        sx,
+        sz,
+        -0.6 * math.sin(h),
+        -0.6 * math.cos(h),
+        width=0.08,
+        color="tab:green",
+        length_includes_head=True,
+    )
     gx, _, gz = episode.goal_position
-    ax.add_patch(patches.Circle((gx, gz), episode.goal_radius, fill=False, ls="--",
-                                color="tab:red", label=f"success radius {episode.goal_radius} m"))
+    ax.add_patch(
+        patches.Circle(
+            (gx, gz),
+            episode.goal_radius,
+            fill=False,
+            ls="--",
+            color="tab:red",
+            label=f"success radius {episode.goal_radius} m",
+        )
+    )
     ax.plot([gx], [gz], "*", color="tab:red", ms=14)
     ax.set_xlim(x0 - 0.5, x1 + 0.5)
     ax.set_ylim(z1 + 0.5, z0 - 0.5)
@@ -79,8 +110,11 @@ def draw(out: str, episode_index: int = 0, frame_size: int = 224, split: str = "
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.legend(loc="lower right", fontsize=8)
-    ax.set_title(f"{episode.scene_id}, episode {episode.episode_id}: "
-                 f"{episode.info['geodesic_distance']:.1f} m geodesic", fontsize=10)
+    ax.set_title(
+        f"{episode.scene_id}, episode {episode.episode_id}: "
+        f"{episode.info['geodesic_distance']:.1f} m geodesic",
+        fontsize=10,
+    )
     fig.suptitle("\n".join(textwrap.wrap(f'"{episode.instruction_text}"', 150)), fontsize=11)
     fig.tight_layout()
     fig.savefig(out, dpi=80)

@@ -4,9 +4,12 @@ One collision rule serves the simulator, the grid and the oracle (:func:`collide
 a disc of radius ``agent_radius`` on the floor and a position is blocked when the disc overlaps a
 wall segment or an object's bounding circle (MiniWorld's own ``intersect`` test). A grid cell is
 navigable when its centre is unblocked, it lies inside a room, and it belongs to the largest
-connected region. Distances use 16-neighbour moves (orthogonal, diagonal and knight moves, costs
-1, sqrt 2, sqrt 5 cells, no corner cutting), within ~3% of the Euclidean shortest path, computed by
-Dijkstra from the goal.
+connected region; cells also keep ``clearance`` (0.1 m) beyond the agent radius, so slivers of
+free space narrower than ~0.2 m (between an object and a wall, say), which an agent with 15 degree
+headings and 0.25 m steps cannot follow, are not on shortest paths. Distances use 16-neighbour
+moves (orthogonal, diagonal and knight moves, costs 1, sqrt 2, sqrt 5 cells, no corner cutting),
+within ~3% of the Euclidean shortest path, computed by Dijkstra from the goal (seeded from the
+navigable cells within 0.5 m in straight, collision-free line of it).
 """
 
 from __future__ import annotations
@@ -66,6 +69,10 @@ def collides(
     return out
 
 
+#: Extra margin in metres that navigable cells keep beyond the agent radius.
+NAV_CLEARANCE_M: float = 0.1
+
+
 class NavGrid:
     """Occupancy grid of a :class:`Scene` with ``cell_size`` cells (default 0.1 m).
 
@@ -76,9 +83,18 @@ class NavGrid:
         room_index: (rows, cols) int, the room of each cell (-1 outside every room).
     """
 
-    def __init__(self, scene: Scene, cell_size: float = 0.1, agent_radius: float | None = None):
+    def __init__(
+        self,
+        scene: Scene,
+        cell_size: float = 0.1,
+        agent_radius: float | None = None,
+        clearance: float = NAV_CLEARANCE_M,
+    ):
         if cell_size <= 0:
             raise ConfigError(f"cell_size must be positive, got {cell_size}")
+        if clearance < 0:
+            raise ConfigError(f"clearance must be >= 0, got {clearance}")
+        self.clearance = float(clearance)
         self.scene = scene
         self.cell_size = float(cell_size)
         self.agent_radius = float(
@@ -104,7 +120,9 @@ class NavGrid:
         free = room_index >= 0
         idx = np.flatnonzero(free)
         for chunk in np.array_split(idx, max(1, len(idx) // 4096)):
-            free[chunk] = ~self.blocked(centres[chunk])
+            free[chunk] = ~collides(
+                centres[chunk], self.agent_radius + self.clearance, self.segments, self.circles
+            )
         self.room_index = room_index.reshape(rows, cols)
         self._free_all = free.reshape(rows, cols)
         self._graph = self._build_graph(self._free_all)
@@ -197,13 +215,13 @@ class NavGrid:
         cell = self.cell_of(goal[None])[0]
         r0, c0 = cell
         seeds, seed_w = [], []
-        for i in range(r0 - 3, r0 + 4):
-            for j in range(c0 - 3, c0 + 4):
+        for i in range(r0 - 5, r0 + 6):
+            for j in range(c0 - 5, c0 + 6):
                 if 0 <= i < rows and 0 <= j < cols and self.navigable[i, j]:
                     centre = self.cell_centres(np.array([i * cols + j]))[0]
                     d = float(np.linalg.norm(centre - goal))
                     # slack: a goal rounded to 0.1 mm may touch a wall by a hair
-                    if d <= 0.3 and self.segment_free(goal, centre, slack=0.01):
+                    if d <= 0.5 and self.segment_free(goal, centre, slack=0.01):
                         seeds.append(i * cols + j)
                         seed_w.append(d)
         if not seeds:
@@ -235,14 +253,24 @@ class DistanceField:
     values: np.ndarray
     predecessors: np.ndarray
 
-    def __call__(self, points: np.ndarray) -> np.ndarray:
+    def __call__(self, points: np.ndarray, fallback: bool = True) -> np.ndarray:
         """(N,) geodesic distance from (x, z) points: min over nearby cells of cell distance plus
-        the straight step to the cell (5x5 window); inf when no reachable cell is near."""
+        the straight step to the cell, in a 5x5 window (0.2 m), then, with ``fallback``, an 11x11
+        one (0.5 m, never across a wall: cells on both sides of one are >= 0.7 m apart) for points
+        in the clearance margin; inf when no reachable cell is near."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        out = self._window_min(p, 2)
+        if fallback and not np.all(np.isfinite(out)):
+            far = ~np.isfinite(out)
+            out[far] = self._window_min(p[far], 5)
+        direct = np.linalg.norm(p - self.goal[None], axis=1)
+        return np.where(direct < 0.3, np.minimum(out, direct), out)
+
+    def _window_min(self, p: np.ndarray, half: int) -> np.ndarray:
         g = self.grid
         rows, cols = g.shape
         rc = g.cell_of(p)
-        off = np.arange(-2, 3)
+        off = np.arange(-half, half + 1)
         ri = rc[:, 0, None, None] + off[None, :, None]
         ci = rc[:, 1, None, None] + off[None, None, :]
         ri, ci = np.broadcast_arrays(ri, ci)
@@ -251,9 +279,7 @@ class DistanceField:
         vals = np.where(inside, self.values[ri_c, ci_c], np.inf)
         centres = g.origin + (np.stack([ci_c, ri_c], axis=-1) + 0.5) * g.cell_size
         step = np.linalg.norm(centres - p[:, None, None, :], axis=-1)
-        out = np.min((vals + step).reshape(len(p), -1), axis=1)
-        direct = np.linalg.norm(p - self.goal[None], axis=1)
-        return np.where(direct < 0.3, np.minimum(out, direct), out)
+        return np.min((vals + step).reshape(len(p), -1), axis=1)
 
     def path_from(self, start: np.ndarray) -> np.ndarray:
         """(M, 2) shortest grid path from the (x, z) ``start`` to the goal, both ends included."""
@@ -262,8 +288,8 @@ class DistanceField:
         rows, cols = g.shape
         r0, c0 = g.cell_of(start[None])[0]
         best, best_v = None, np.inf
-        for i in range(max(0, r0 - 2), min(rows, r0 + 3)):
-            for j in range(max(0, c0 - 2), min(cols, c0 + 3)):
+        for i in range(max(0, r0 - 5), min(rows, r0 + 6)):
+            for j in range(max(0, c0 - 5), min(cols, c0 + 6)):
                 v = self.values[i, j]
                 if np.isfinite(v):
                     c = g.cell_centres(np.array([i * cols + j]))[0]
@@ -289,7 +315,7 @@ class DistanceField:
         i = 0
         while i < len(dense) - 1:
             j = len(dense) - 1
-            while j > i + 1 and not g.segment_free(dense[i], dense[j]):
+            while j > i + 1 and not g.segment_free(dense[i], dense[j], slack=-g.clearance / 2):
                 j -= 1
             out.append(dense[j])
             i = j

@@ -69,7 +69,9 @@ class OracleFollower:
         offsets, heads = self.headings()
         steps = np.stack([-np.sin(heads), -np.cos(heads)], axis=1) * FORWARD_STEP_M
         targets = here[None] + steps
-        values = field(targets)
+        values = field(targets, fallback=False)  # steps into the clearance margin are last
+        if not np.isfinite(values).any():  # resort (only when already in the margin)
+            values = field(targets)
         values[env.navgrid().blocked(targets)] = np.inf
         cost = values + TURN_COST_M * np.abs(offsets)
         best = int(np.argmin(cost))
