@@ -79,3 +79,20 @@ def test_report_refuses_incomplete_results(tmp_path, run_dir):
     write_jsonl(ResultStore(broken).part_path("x"), records[:-1])
     with pytest.raises(ResultsError, match="planned episode"):
         write_report(broken)
+
+
+def test_report_with_several_severities_and_seeds(tmp_path):
+    cfg = fake_config(
+        decorruptors=("none", "identity"),
+        corruptions=("clean", "fog"),
+        severities=(1, 3),
+        seeds=(0, 1),
+        num_episodes=2,
+        clean_num_episodes=2,
+    )
+    run_eval(cfg, tmp_path, progress=False)
+    text = write_report(tmp_path).read_text()
+    header = next(line for line in text.splitlines() if line.startswith("| Metric |"))
+    assert "Fog@1" in header and "Fog@3" in header
+    summaries = load_run(tmp_path)
+    assert all(s.n == 4 for s in summaries.values())  # 2 episodes x 2 seeds pooled
