@@ -36,13 +36,15 @@ class LMAgentConfig:
             False gives free decoding and the agent's parse-failure rule).
         aux_loss_weight: weight of the training-only auxiliary loss (the answer predicted from
             the current frame's visual tokens alone), which grounds the frame encoder early.
+        history_grad: back-propagate into the frame encoder through history frames too (False:
+            only through current frames, a third of the encoder's training cost).
     """
 
     frame_size: int = 64
-    vision_channels: tuple[int, int, int, int] = (32, 64, 96, 128)
+    vision_channels: tuple[int, int, int, int] = (16, 32, 64, 128)
     current_grid: int = 4
     history_grid: int = 2
-    max_history: int = 24
+    max_history: int = 16
     max_instruction_tokens: int = 48
     max_answer_tokens: int = 12
     d_model: int = 128
@@ -53,6 +55,7 @@ class LMAgentConfig:
     max_repeat: int = 3
     constrained: bool = False
     aux_loss_weight: float = 0.5
+    history_grad: bool = False
 
     def __post_init__(self) -> None:
         if self.frame_size < 16 or self.frame_size % 8:

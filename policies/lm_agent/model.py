@@ -150,7 +150,7 @@ class LMNavModel(nn.Module):
         Returns:
             scalar loss tensor.
         """
-        feats = self.encoder.features(frames)
+        feats = self._train_features(frames, steps)
         aux = self._aux_loss(feats, steps)
         seqs, labels = [], []
         for s in steps:
@@ -171,6 +171,23 @@ class LMNavModel(nn.Module):
         pos = torch.arange(length, device=self.device).expand(len(seqs), -1)
         out = self.lm(inputs_embeds=emb, attention_mask=mask, position_ids=pos, labels=lab)
         return out.loss if aux is None else out.loss + self.config.aux_loss_weight * aux
+
+    def _train_features(self, frames: torch.Tensor, steps: Sequence[StepInput]) -> torch.Tensor:
+        """Features of every frame; with ``history_grad`` False, frames that are only ever
+        history get no encoder gradient (their tokens' projection still learns), which cuts the
+        encoder's backward pass to the current frames."""
+        if self.config.history_grad or not torch.is_grad_enabled():
+            return self.encoder.features(frames)
+        current = sorted({s.current for s in steps})
+        rest = sorted(set(range(len(frames))) - set(current))
+        cur_feats = self.encoder.features(frames[current])
+        feats = cur_feats.new_zeros((len(frames),) + cur_feats.shape[1:])
+        feats = feats.index_copy(0, torch.as_tensor(current, device=frames.device), cur_feats)
+        if rest:
+            with torch.no_grad():
+                hist = self.encoder.features(frames[rest])
+            feats = feats.index_copy(0, torch.as_tensor(rest, device=frames.device), hist)
+        return feats
 
     def _aux_loss(self, feats: torch.Tensor, steps: Sequence[StepInput]) -> torch.Tensor | None:
         with_cmd = [s for s in steps if s.command >= 0]

@@ -125,8 +125,12 @@ def _atomic(habitat_id: int, turn_unit: int):
 class Trainer:
     """One run folder: ``data/round-XX.npz``, ``latest/`` (weights + optimizer), ``state.json``."""
 
-    def __init__(self, args: argparse.Namespace):
+    def __init__(self, args: argparse.Namespace, argv: list[str] | None = None):
         self.args = args
+        argv = sys.argv[1:] if argv is None else argv
+        self.command = " ".join(
+            ["python -m policies.lm_agent.train"] + [shlex.quote(x) for x in argv]
+        )
         self.out = Path(args.out)
         self.device = torch.device(args.device) if args.device else default_device()
         self.world = get_world(args.world, args.turn_unit, args.max_steps)
@@ -175,6 +179,7 @@ class Trainer:
             if not fresh and (self.out / "latest" / "optimizer.safetensors").is_file():
                 _load_optimizer(self.opt, self.out / "latest")
             self.state["resumed"] = self.state.get("resumed", 0) + 1
+            self.state.setdefault("commands", []).append(self.command)
             return
         if self.out.exists() and any(self.out.iterdir()) and not a.resume:
             raise ConfigError(f"{self.out} is not empty: pass --resume or a new --out")
@@ -191,7 +196,7 @@ class Trainer:
             "step": 0,
             "wall_s": {},
             "rounds": [],
-            "command": " ".join(shlex.quote(x) for x in sys.argv),
+            "command": self.command,
             "args": vars(a),
             "num_parameters": self.model.num_parameters(),
             "device": str(self.device),
@@ -424,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
-        final = Trainer(args).run()
+        final = Trainer(args, argv).run()
     except (ConfigError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
