@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import platform
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -73,6 +74,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--kl-weight", type=float, default=1e-6)
+    p.add_argument(
+        "--init-logvar",
+        type=float,
+        default=-10.0,
+        help="posterior log-variance at the start of a run (fresh or --init); the diffusers "
+        "default of ~0 (std 1) drowns the latents in sampling noise early in training",
+    )
     p.add_argument("--edge-weight", type=float, default=0.5)
     p.add_argument("--corrupt-share", type=float, default=0.25)
     p.add_argument("--grad-clip", type=float, default=1.0)
@@ -83,6 +91,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-every", type=int, default=500)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     p.add_argument("--init", default=None, help="start from the weights of this codec folder")
+    p.add_argument(
+        "--export",
+        default=None,
+        help="also copy the final codec and its model card to this folder (e.g. the shipped one)",
+    )
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -153,6 +166,17 @@ def build_frame_bank(args: argparse.Namespace) -> FrameBank:
     rng = np.random.default_rng(args.seed + 2)
     val["seen"] = train[rng.choice(len(train), size=min(nv, len(train)), replace=False)]
     return FrameBank(train=train, val=val, sources=sources)
+
+
+@torch.no_grad()
+def init_posterior_logvar(codec: LatentCodec, value: float) -> None:
+    """Make the posterior log-variance the constant ``value`` (its 1x1 ``quant_conv`` rows)."""
+    qc = codec.vae.quant_conv
+    if qc is None:
+        return
+    c = codec.latent_channels
+    qc.weight[c:] = 0.0
+    qc.bias[c:] = value
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -262,6 +286,8 @@ def run(args: argparse.Namespace) -> int:
         codec = LatentCodec.from_pretrained(args.init)
     else:
         codec = LatentCodec.from_config(config, seed=args.seed)
+    if not (args.resume and (ckpt / "config.json").is_file()):
+        init_posterior_logvar(codec, args.init_logvar)
     codec = codec.to(device).train()
 
     bank = build_frame_bank(args)
@@ -366,6 +392,11 @@ def run(args: argparse.Namespace) -> int:
     write_model_card(
         out, args, codec, bank, log, final, wall_before + time.time() - t_start, device, commands
     )
+    if args.export:
+        export = Path(args.export)
+        export.mkdir(parents=True, exist_ok=True)
+        for name in ("config.json", "codec.safetensors", "README.md", "training.json"):
+            shutil.copyfile(out / name, export / name)
     print(json.dumps({"out": str(out), "shift": shift, "scaling_factor": scale, "final": final}))
     return 0
 
