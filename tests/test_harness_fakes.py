@@ -230,3 +230,26 @@ def untrained_flowdec(device: str = "cpu", temporal: bool = True, steps: int = 2
             centroids.update(a, rng.normal(size=(4, codec.latent_channels, 4, 4)))
     config = FlowDecConfig(steps=steps, temporal_filter=temporal, device=device, w_theta=0.0)
     return FlowDec(codec, net, centroids, config)
+
+
+def save_tiny_lm_agent(folder, seed: int = 0, **changes) -> None:
+    """An untrained, tiny LM agent checkpoint (the harness loads it as ``lm-agent``)."""
+    import torch
+
+    from policies.lm_agent import LMAgentConfig, LMNavModel, build_tokenizer, save_checkpoint
+
+    config = LMAgentConfig(
+        frame_size=32,
+        vision_channels=(8, 16, 16, 32),
+        current_grid=2,
+        history_grid=1,
+        max_history=4,
+        d_model=32,
+        n_layer=1,
+        n_head=2,
+        max_answer_tokens=10,
+        **changes,
+    )
+    torch.manual_seed(seed)
+    model = LMNavModel(config, build_tokenizer(["walk forward to the goal number 1"]))
+    save_checkpoint(model, folder)

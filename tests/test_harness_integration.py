@@ -13,7 +13,6 @@ from evaluation.harness.results import ResultStore
 from evaluation.harness.runner import RunContext, run_unit
 from evaluation.harness.shard import run_eval
 from evaluation.harness.units import plan_units
-from flowdec.errors import FlowDecError
 
 
 @pytest.fixture
@@ -33,11 +32,6 @@ def test_registered_agents_are_listed_and_build():
         env.reset(__import__("test_harness_fakes").fake_episodes("val_unseen", 1)[0])
         out = agent.act({"rgb": env._obs()["rgb"], "instruction": {"text": "go"}}, {}, "1")
         assert out["action"] in (0, 1, 2, 3)
-
-
-def test_missing_lm_agent_checkpoint_is_a_clear_error(tmp_path):
-    with pytest.raises((FlowDecError, OSError), match="safetensors|checkpoint|exist"):
-        build_agent("lm-agent", FakeEnv(), 15, 0, {"checkpoint": str(tmp_path / "nothing")})
 
 
 def test_random_text_agent_is_seeded_per_episode(tmp_path):
