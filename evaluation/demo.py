@@ -136,8 +136,12 @@ def demo_config(args: argparse.Namespace) -> tuple[EvalConfig, list[str]]:
 
 
 def run_dir_for(parent: Path, config: EvalConfig) -> Path:
-    """One folder per demo configuration, so a rerun resumes and a new fallback starts afresh."""
-    digest = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()
+    """One folder per demo configuration and set of checkpoints, so a rerun resumes and a new
+    fallback (or retrained weights) starts afresh."""
+    from evaluation.harness.manifest import checkpoint_hashes
+
+    key = {"config": config.to_dict(), "checkpoints": checkpoint_hashes()}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
     return parent / f"{config.agent}-{digest[:8]}"
 
 

@@ -243,3 +243,22 @@ def test_manifest_hashes_checkpoints_given_to_arms(tmp_path):
     hashes = {k.rsplit("/", 1)[-1]: v for k, v in manifest["checkpoints"].items()}
     assert hashes["model.safetensors"] == sha256_file(ckpt / "model.safetensors")
     assert "config.json" in hashes and manifest["code"]["commit"]
+
+
+def test_resume_refuses_changed_checkpoints(tmp_path):
+    ckpt = tmp_path / "ckpt.safetensors"
+    ckpt.write_bytes(b"one")
+    cfg = fake_config(
+        decorruptors=("none",),
+        corruptions=("clean",),
+        clean_num_episodes=2,
+        decorruptor_kwargs={"x": {"checkpoint": str(ckpt)}},
+    )
+    run_eval(cfg, tmp_path / "run", limit=1, progress=False)
+    ckpt.write_bytes(b"two")
+    with pytest.raises(ConfigError, match="different checkpoints"):
+        run_eval(cfg, tmp_path / "run", progress=False)
+    ckpt.write_bytes(b"one")
+    run_eval(cfg, tmp_path / "run", workers=1, progress=False)
+    invocations = read_manifest(tmp_path / "run")["invocations"]
+    assert len(invocations) == 2 and invocations[0]["workers"] == 1

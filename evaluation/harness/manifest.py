@@ -121,21 +121,29 @@ def _torch_threads(config: EvalConfig) -> int | None:
     return int(torch.get_num_threads()) if torch is not None else None
 
 
-def write_or_check_manifest(run_dir: Path, manifest: dict[str, Any]) -> dict[str, Any]:
-    """Write the manifest, or check an existing one has the same config and episodes."""
+def write_or_check_manifest(
+    run_dir: Path, manifest: dict[str, Any], workers: int = 1, use_ray: bool = False
+) -> dict[str, Any]:
+    """Write the manifest, or check an existing one has the same config, episodes and
+    checkpoints (so a resumed run never mixes results of two models); each invocation (time,
+    code version, workers) is appended to ``invocations``."""
     path = Path(run_dir) / MANIFEST
+    invocation = {
+        "utc": manifest["created_utc"],
+        "code": manifest["code"],
+        "workers": workers,
+        "ray": use_ray,
+    }
     if path.exists():
         old = read_manifest(run_dir)
-        for key in ("config", "episodes"):
+        for key in ("config", "episodes", "checkpoints"):
             if old.get(key) != manifest[key]:
                 raise ConfigError(
                     f"{path} was written for a different {key}; resume only with the same "
-                    "config, or give a new output folder"
+                    "config and checkpoints, or give a new output folder"
                 )
-        if old.get("checkpoints") != manifest["checkpoints"]:
-            old.setdefault("resumed_with_checkpoints", []).append(manifest["checkpoints"])
-        old.setdefault("resumed_utc", []).append(manifest["created_utc"])
         manifest = old
+    manifest.setdefault("invocations", []).append(invocation)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return manifest

@@ -153,7 +153,9 @@ def run_eval(
     start = time.perf_counter()
     episodes = context.setup().episodes if context is not None else load_run_episodes(config)
     units = plan_units(config, episodes)
-    write_or_check_manifest(run_dir, build_manifest(config, episodes, units))
+    write_or_check_manifest(
+        run_dir, build_manifest(config, episodes, units), workers=workers, use_ray=use_ray
+    )
     finished = ResultStore(run_dir).finished_keys()
     todo = [u for u in units if u.key not in finished]
     if limit is not None:
