@@ -624,6 +624,13 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
             else ""
         ),
         f"- Episodes per condition (every method sees the same ones): {n_eps}",
+        f"- Machine: {data.manifest.get('cpu_count')} CPU cores, torch threads per worker "
+        f"{data.manifest.get('torch_threads')}, workers per invocation "
+        f"{[i.get('workers') for i in data.manifest.get('invocations', [])]}; checkpoints: "
+        + (
+            ", ".join(f"`{k}` {v[:12]}" for k, v in data.manifest.get("checkpoints", {}).items())
+            or "none"
+        ),
         "- Intervals are 95%: Wilson for SR / oracle success, Student t otherwise. "
         "Avg. pools every corrupted episode (equal episodes per corruption: the mean of the "
         "columns). Recovery = (SR_dec - SR_cor) / (SR_clean - SR_cor) on the averages, "
