@@ -93,6 +93,8 @@ def test_eval_runs_estimates_reports_and_resumes(tmp_path, capsys):
 
     assert cli.run(parse(base)) == 0
     assert "Ran 0 episode(s) (20 already done)" in capsys.readouterr().out
+    assert cli.run(parse(["--resume", "--out", str(out), "--no-progress"])) == 0
+    assert "Ran 0 episode(s) (20 already done)" in capsys.readouterr().out
     assert cli.run(parse([*base, "--report-only"])) == 0
 
 

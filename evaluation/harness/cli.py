@@ -115,6 +115,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-estimate", action="store_true", help="skip the time estimate")
     parser.add_argument("--estimate-only", action="store_true", help="print the estimate, stop")
     parser.add_argument("--report-only", action="store_true", help="only write the report")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out with the config of its manifest",
+    )
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
         "--list",
@@ -207,7 +212,12 @@ def run(args: argparse.Namespace) -> int:
             print(headline_table(out))
             print(f"\nReport: {report}")
             return 0
-        config = config_from_args(args)
+        if args.resume:
+            from evaluation.harness.manifest import read_manifest
+
+            config = EvalConfig.from_dict(read_manifest(out)["config"])
+        else:
+            config = config_from_args(args)
         summary = evaluate(config, out, args)
         if summary is None:
             return 0
@@ -234,6 +244,10 @@ def evaluate(config: EvalConfig, out: Path, args: argparse.Namespace) -> Any:
     from evaluation.harness.shard import run_eval
     from evaluation.harness.units import arms, plan_units
 
+    if config.torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(config.torch_threads)
     ctx = RunContext(config).setup()
     units = plan_units(config, ctx.episodes)
     done = ResultStore(out).finished_keys()
