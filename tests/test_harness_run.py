@@ -262,3 +262,14 @@ def test_resume_refuses_changed_checkpoints(tmp_path):
     run_eval(cfg, tmp_path / "run", workers=1, progress=False)
     invocations = read_manifest(tmp_path / "run")["invocations"]
     assert len(invocations) == 2 and invocations[0]["workers"] == 1
+
+
+def test_warp_error_on_the_first_episodes_only(tmp_path):
+    cfg = fake_config(
+        decorruptors=("none",), corruptions=("clean",), clean_num_episodes=3, warp_episodes=1
+    )
+    run_eval(cfg, tmp_path, progress=False)
+    by_index = {r["episode_index"]: r for r in ResultStore(tmp_path).records()}
+    assert by_index[0]["warp_error"] is not None and by_index[0]["warp_pairs"] > 0
+    assert by_index[1]["warp_error"] is None and by_index[2]["warp_pairs"] == 0
+    assert load_run(tmp_path)[next(iter(load_run(tmp_path)))].warp_error.n == 1

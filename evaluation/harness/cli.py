@@ -102,6 +102,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="switch to CORRUPTION at frame STEP in every corrupted episode",
     )
     parser.add_argument("--no-warp", action="store_true", help="skip the warp error")
+    parser.add_argument(
+        "--warp-episodes", type=int, help="warp error on the first N episodes of each arm only"
+    )
     parser.add_argument("--device", help="cpu or cuda for decorruptors that take one")
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
     parser.add_argument("--threads", type=int, help="torch CPU threads per worker")
@@ -179,6 +182,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         ("success_distance", "success_distance"),
         ("device", "device"),
         ("threads", "torch_threads"),
+        ("warp_episodes", "warp_episodes"),
     ):
         if getattr(args, flag) is not None:
             changes[key] = getattr(args, flag)

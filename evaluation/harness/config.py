@@ -62,6 +62,8 @@ class EvalConfig:
         time_varying_to: the corruption switched to when ``time_varying`` is set.
         switch_step: the frame index where a time-varying corruption switches.
         warp_error: compute the warp error of the frames the agent saw (needs depth and pose).
+        warp_episodes: only on the first this many episodes of each arm (None: all); the paper
+            measures it on 100 trajectories. It costs about as much per step as the env.
         save_frames: episodes (ids) whose corrupted and decorrupted frames are kept for the
             report's strips (per arm). Empty: the first episode of the run.
         device: torch device for decorruptors that accept one ("cpu" or "cuda").
@@ -90,6 +92,7 @@ class EvalConfig:
     time_varying_to: str = "fog"
     switch_step: int = 20
     warp_error: bool = True
+    warp_episodes: int | None = None
     save_frames: tuple[str, ...] = ()
     device: str = "cpu"
     torch_threads: int | None = None
@@ -121,7 +124,13 @@ class EvalConfig:
                 raise ConfigError(f"seeds must be non-negative integers, got {s!r}")
         if self.episodes_file is None and self.split not in SPLITS:
             raise ConfigError(f"split must be one of {SPLITS}, got {self.split!r}")
-        for name in ("num_episodes", "clean_num_episodes", "max_steps", "torch_threads"):
+        for name in (
+            "num_episodes",
+            "clean_num_episodes",
+            "max_steps",
+            "torch_threads",
+            "warp_episodes",
+        ):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, int) or value < 1):
                 raise ConfigError(f"EvalConfig.{name} must be a positive integer, got {value!r}")

@@ -119,7 +119,9 @@ def estimate_run(
         dec_s[name] = _timed(lambda d=dec: d.decorrupt(frame, None), repeats)
     per_unit = []
     for u in units:
-        per_step = env_s + warp_s + agent_s + dec_s.get(u.arm.decorruptor, 0.0)
+        with_warp = config.warp_episodes is None or u.episode_index < config.warp_episodes
+        per_step = env_s + (warp_s if with_warp else 0.0) + agent_s
+        per_step += dec_s.get(u.arm.decorruptor, 0.0)
         per_step += corrupt_s if u.arm.corruption != CLEAN else 0.0
         per_unit.append(per_step)
     total = float(sum(per_unit))

@@ -650,6 +650,15 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
         "",
         "## 3. Warp error of the frames the agent saw (lower is better)",
         "",
+        "Lai et al.'s warp error between consecutive frames the agent saw, with the exact flow of "
+        "the clean frames from depth and pose (occlusions masked), averaged per episode"
+        + (
+            f", on the first {cfg.get('warp_episodes')} episodes of each arm"
+            if cfg.get("warp_episodes")
+            else ""
+        )
+        + ".",
+        "",
         table_warp(data),
         "",
         "## 4. Latency and peak memory per frame",

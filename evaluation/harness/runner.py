@@ -265,7 +265,10 @@ def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str
     unparsable = 0
     warp_values: list[float] = []
     warp_empty = 0
-    K = np.asarray(env.intrinsics, dtype=np.float64) if config.warp_error else None
+    with_warp = config.warp_error and (
+        config.warp_episodes is None or unit.episode_index < config.warp_episodes
+    )
+    K = np.asarray(env.intrinsics, dtype=np.float64) if with_warp else None
     prev_obs: dict | None = None
     prev_seen: np.ndarray | None = None
     kept: dict[str, list[np.ndarray]] = {"clean": [], "corrupted": [], "seen": []}
