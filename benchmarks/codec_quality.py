@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -51,13 +52,15 @@ def timing(codec: LatentCodec, frame: np.ndarray, runs: int) -> dict:
     x = frames_to_tensor(frame)
     for _ in range(3):
         codec.decode(codec.encode(x))
-    enc, dec = [], []
+    enc, dec, cpu = [], [], []
     for _ in range(runs):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         z = codec.encode(x)
         t1 = time.perf_counter()
         codec.decode(z)
         t2 = time.perf_counter()
+        cpu.append((time.process_time() - c0) * 1e3)
         enc.append((t1 - t0) * 1e3)
         dec.append((t2 - t1) * 1e3)
     both = [a + b for a, b in zip(enc, dec, strict=True)]
@@ -67,6 +70,9 @@ def timing(codec: LatentCodec, frame: np.ndarray, runs: int) -> dict:
         "encode_ms": round(statistics.median(enc), 2),
         "decode_ms": round(statistics.median(dec), 2),
         "encode_decode_ms": round(statistics.median(both), 2),
+        # CPU time of this process: on a machine shared with other jobs, wall time overstates
+        # the cost; with --threads 1 this is what an idle core would take
+        "encode_decode_cpu_ms": round(statistics.median(cpu), 2),
     }
 
 
@@ -115,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     mean_frame = torch.from_numpy(seen.reshape(-1, 3).mean(0) / 127.5 - 1).float().view(1, 3, 1, 1)
     result = {
         "codec": args.codec,
+        "load_average": [round(v, 2) for v in os.getloadavg()],
         "num_parameters": codec.num_parameters(),
         "threads": args.threads,
         "seen": {"source": seen_src, **quality(codec, seen, mean_frame)},
