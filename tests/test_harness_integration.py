@@ -13,6 +13,7 @@ from evaluation.harness.results import ResultStore
 from evaluation.harness.runner import RunContext, run_unit
 from evaluation.harness.shard import run_eval
 from evaluation.harness.units import plan_units
+from flowdec.errors import ConfigError
 
 
 @pytest.fixture
@@ -94,3 +95,26 @@ def test_one_decorruptor_under_two_arm_names(tmp_path):
     )
     assert build_decorruptor("nlm#strong", cfg).config.h == 30.0
     assert build_decorruptor("nlm", cfg).config.h != 30.0
+
+
+class KeywordOnlyAgent:
+    """An agent class that does not take the env (built from its own keywords)."""
+
+    def __init__(self, turn_unit: int = 15):
+        self.turn_unit = turn_unit
+
+    def reset(self):
+        pass
+
+    def act(self, observations, info=None, episode_id=None):
+        return {"action": 0}
+
+
+def test_agent_classes_by_import_path_with_or_without_env():
+    env = FakeEnv()
+    agent = build_agent("test_harness_integration:KeywordOnlyAgent", env, 30, 0, {})
+    assert isinstance(agent, KeywordOnlyAgent) and agent.turn_unit == 30
+    fake = build_agent("test_harness_fakes:FakeAgent", env, 15, 3, {"noise": 0.0})
+    assert fake.noise == 0.0
+    with pytest.raises(ConfigError, match="without act"):
+        build_agent("test_harness_fakes:Darken", env, 15, 0, {})

@@ -158,12 +158,33 @@ def scripted(
     return _text_agent_class()(make, seed, turn_unit=turn_unit)
 
 
+def _takes_env(factory: Callable[..., Any]) -> bool:
+    """Whether ``factory`` takes the env: a parameter named ``env``, or a first positional one
+    without a default."""
+    try:
+        params = list(inspect.signature(factory).parameters.values())
+    except (TypeError, ValueError):
+        return True
+    if any(p.name == "env" for p in params):
+        return True
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    return (
+        bool(positional)
+        and positional[0].default is inspect.Parameter.empty
+        and (positional[0].name not in ("turn_unit", "seed"))
+    )
+
+
 def build_agent(
     name: str, env: Any, turn_unit: int, seed: int, kwargs: dict[str, Any] | None = None
 ) -> Any:
     """Build the agent ``name`` (registered name or import path) and check its interface."""
     factory = AGENTS.resolve(name)
-    agent = call_with_accepted(factory, env, turn_unit=turn_unit, seed=seed, **(kwargs or {}))
+    kwargs = dict(kwargs or {})
+    if _takes_env(factory):
+        agent = call_with_accepted(factory, env, turn_unit=turn_unit, seed=seed, **kwargs)
+    else:  # e.g. a NaVid-style class built from its own keywords only
+        agent = call_with_accepted(factory, turn_unit=turn_unit, seed=seed, **kwargs)
     for method in ("reset", "act"):
         if not callable(getattr(agent, method, None)):
             raise ConfigError(
