@@ -29,7 +29,9 @@ from flowdec.errors import ConfigError, FlowDecError
 
 DEMO_CORRUPTIONS: tuple[str, ...] = (CLEAN, "gaussian_noise", "fog", "contrast")
 DEMO_EPISODES = 5
-DEMO_MAX_STEPS = 200
+DEMO_MAX_STEPS = 150
+#: Warp error on the first few episodes of each arm only (it costs about an env step per step).
+DEMO_WARP_EPISODES = 3
 #: Decorruptors the demo tries, in order; missing ones are reported and skipped.
 DEMO_DECORRUPTORS: tuple[str, ...] = ("flowdec", "nlm")
 #: Agents the demo tries, best first.
@@ -129,6 +131,7 @@ def demo_config(args: argparse.Namespace) -> tuple[EvalConfig, list[str]]:
         env=DEMO_ENV,
         episode_source=DEMO_EPISODE_SOURCE,
         torch_threads=max(1, (os.cpu_count() or 1) // max(1, args.workers)),
+        warp_episodes=DEMO_WARP_EPISODES,
     )
     cfg, notes = choose_agent(base, args.agent)
     decs, more = choose_decorruptors(cfg, args.decorruptors)
