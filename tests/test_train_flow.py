@@ -169,3 +169,40 @@ def test_cli_arguments_parse():
     assert args.steps == 10 and args.resume and args.data == ["d"] and args.lr == 5e-5
     args = build_parser("centroids").parse_args(["centroids", "--model", "m", "--data", "d"])
     assert args.model == "m" and args.merge == []
+
+
+def test_init_warm_starts_from_another_model(tmp_path):
+    c = codec()
+    data = encode_pairs(pairs(16), c, noise, aug_variants=1, progress=False)
+    kw = dict(
+        batch_size=8,
+        warmup_steps=1,
+        val_pairs=0,
+        rollout_steps=1,
+        aug_variants=1,
+        ema_decay=0,
+        checkpoint_every=1,
+    )
+    train(
+        c,
+        data,
+        tmp_path / "a",
+        FlowTrainConfig(steps=2, lr=1e-3, seed=1, **kw),
+        NET,
+        noise,
+        progress=False,
+    )
+    train(
+        c,
+        data,
+        tmp_path / "b",
+        FlowTrainConfig(steps=1, lr=1e-12, lr_min=0, seed=2, **kw),
+        NET,
+        noise,
+        progress=False,
+        init=tmp_path / "a",
+    )
+    a = FlowDec.from_pretrained(tmp_path / "a").net.state_dict()
+    b = FlowDec.from_pretrained(tmp_path / "b").net.state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-8) for k in a)
+    assert '"init"' in (tmp_path / "b" / "training.json").read_text()

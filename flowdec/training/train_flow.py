@@ -501,8 +501,12 @@ def train(
     data_name: str = "",
     progress: bool = True,
     infer_steps: int = 20,
+    init: str | Path | None = None,
 ) -> TrainResult:
-    """Train on encoded ``data`` and write a FlowDec model folder to ``out_dir``."""
+    """Train on encoded ``data`` and write a FlowDec model folder to ``out_dir``.
+
+    ``init``: a FlowDec model folder whose velocity weights start the run (same net config).
+    """
     device = torch.device(device)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -524,6 +528,8 @@ def train(
             f"net has {net_config.latent_channels} latent channels, data {data.z_cur.shape[1]}"
         )
     net = VelocityNet(net_config, seed=cfg.seed)
+    if init is not None:  # warm start (fresh optimizer and schedule), e.g. from another codec's run
+        load_module_state(net, Path(init) / "velocity.safetensors")
     net.to(device).train()
     codec.to(device).eval()
     for p in codec.parameters():
@@ -573,6 +579,7 @@ def train(
             "log": log,
             "git": _git_commit(),
             "written": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+            "init": str(init) if init else None,
         }
 
     def checkpoint(val_metrics: dict) -> None:
@@ -696,6 +703,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state")
+    p.add_argument("--init", default=None, help="FlowDec model folder to warm-start the U-Net")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -788,6 +796,7 @@ def run(args: argparse.Namespace) -> int:
         data_name=", ".join(args.data),
         progress=not args.no_progress,
         infer_steps=args.infer_steps,
+        init=args.init,
     )
     print(
         json.dumps(
