@@ -13,10 +13,12 @@ import sys
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("evaluation.demo", "short wrapped-vs-unwrapped demo on the embedded default world"),
+    "eval": ("evaluation.harness.cli", "agent x decorruptor x corruption benchmark with a report"),
     "collect": ("evaluation.collect", "collect clean (action, frame, previous frame) pairs"),
     "train-codec": ("flowdec.training.train_codec", "train the compact VAE codec"),
     "train-flow": ("flowdec.training.train_flow", "train the FlowDec velocity network"),
     "centroids": ("flowdec.training.build_centroids", "compute action centroids (eq. 11)"),
+    "train-dpm": ("flowdec.training.train_dpm", "train the Dec-DPM-style diffusion baseline"),
 }
 
 
