@@ -14,7 +14,7 @@ from flowdec.errors import ConfigError, RegistryError
 DECORRUPTOR_MODULES: tuple[str, ...] = (
     "flowdec.baselines.classical",
     "flowdec.filter",
-    "flowdec.baselines.dec_dpm",
+    "flowdec.baselines.dpm",
     "flowdec.baselines",
 )
 
