@@ -4,11 +4,11 @@
 
 For each condition (clean, then each corruption at ``--severity``) the learned agent runs the same
 ``--episodes`` val_unseen episodes (a seeded subset); the random text policy (NaVid-dialect
-answers from ``policies.text_policies.RandomTextPolicy``) and, with ``--oracle``, the privileged
-oracle text policy run clean as the lower and upper bounds. Success is VLN-CE's: STOP within the
-goal radius (3 m geodesic). Rates come with 95% Wilson intervals. Frames are rendered at
-``--frame-size`` (the world's 128 default), corrupted at that size with a per-frame seed, then
-handed to the agent (which resizes them to its own input size).
+answers from ``policies.text_policies.RandomTextPolicy``) and the privileged oracle text policy
+run clean as the lower and upper bounds (``--agents`` picks which of lm, random, oracle run).
+Success is VLN-CE's: STOP within the goal radius (3 m geodesic). Rates come with 95% Wilson
+intervals. Frames are rendered at ``--frame-size`` (the world's 128 default), corrupted at that
+size with a per-frame seed, then handed to the agent (which resizes them to its own input size).
 """
 
 from __future__ import annotations
@@ -90,8 +90,9 @@ def main(argv=None) -> int:
     p.add_argument("--frame-size", type=int, default=128)
     p.add_argument("--max-steps", type=int, default=500, help="episode step cap (VLN-CE: 500)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--turn-unit", type=int, default=None, help="check the checkpoint's unit")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--oracle", action="store_true", help="also run the oracle text policy")
+    p.add_argument("--agents", default="random,lm", help="comma list of lm, random, oracle")
     p.add_argument("--out", default=None, help="JSON file for the summary and per-episode rows")
     args = p.parse_args(argv)
 
@@ -107,6 +108,8 @@ def main(argv=None) -> int:
     t_start = time.time()
     agent = LMNavAgent.from_pretrained(args.checkpoint, device="cpu")
     unit = agent.config.turn_unit
+    if args.turn_unit is not None and args.turn_unit != unit:
+        p.error(f"the checkpoint turns {unit} degrees, not {args.turn_unit}")
     pool = episodes_for_split(args.split)
     rng = np.random.default_rng(args.seed)
     pick = sorted(rng.choice(len(pool), min(args.episodes, len(pool)), replace=False))
@@ -126,12 +129,19 @@ def main(argv=None) -> int:
         policy = RandomTextPolicy(seed=args.seed * 100003 + i, turn_unit=unit)
         return TextAgent(policy, turn_unit=unit)
 
-    conditions = [("random_text/clean", rand, None)]
-    if args.oracle:
+    wanted = set(args.agents.split(","))
+    unknown = wanted - {"random", "oracle", "lm"}
+    if unknown:
+        p.error(f"unknown agents {sorted(unknown)}; known: lm, oracle, random")
+    conditions = []
+    if "random" in wanted:
+        conditions.append(("random_text/clean", rand, None))
+    if "oracle" in wanted:
         conditions.append(("oracle_text/clean", lambda i: OracleTextAgent(env, unit), None))
-    conditions.append(("lm_agent/clean", lm, None))
-    for name in [c for c in args.corruptions.split(",") if c]:
-        conditions.append((f"lm_agent/{name}", lm, name))
+    if "lm" in wanted:
+        conditions.append(("lm_agent/clean", lm, None))
+        for name in [c for c in args.corruptions.split(",") if c]:
+            conditions.append((f"lm_agent/{name}", lm, name))
     for key, make, corruption in conditions:
         t0 = time.time()
         rows[key] = run_episodes(make, env, episodes, corruption, args.severity, args.seed, key)

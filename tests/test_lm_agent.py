@@ -396,3 +396,18 @@ def test_train_cli_is_resumable_and_seeded(tmp_path):
     info = json.loads((tmp_path / "a" / "final" / "training.json").read_text())
     assert info["frames"] > 0 and len(info["rounds"]) == 2
     assert main(["--out", str(tmp_path / "a")] + common) == 2  # not empty, no --resume
+
+
+def test_dagger_fraction_sets_the_share_of_agent_driven_records():
+    env = ToyEnv(32)
+    recs = [oracle_rollout(env, ToyOracle(env), e, 32) for e in toy_episodes(4, seed=6)]
+    recs[0].driver = "agent"
+    recs[0].instruction = "Walk to the blue box."  # a text no other record has
+    ds = ImitationDataset(recs)
+    model = tiny_model()
+    rng = np.random.default_rng(0)
+    _, steps = ds.batch(model, rng, episodes=6, per_episode=1, agent_fraction=1.0)
+    instr = model.instruction_ids(recs[0].instruction)
+    assert all(s.instruction == instr for s in steps)
+    _, steps = ds.batch(model, rng, episodes=6, per_episode=1, agent_fraction=0.0)
+    assert not any(s.instruction == instr for s in steps)

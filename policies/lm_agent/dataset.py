@@ -70,9 +70,17 @@ class ImitationDataset:
         return sum(len(r.frames) for r in self.records)
 
     def batch(
-        self, model: LMNavModel, rng: np.random.Generator, episodes: int = 8, per_episode: int = 4
+        self,
+        model: LMNavModel,
+        rng: np.random.Generator,
+        episodes: int = 8,
+        per_episode: int = 4,
+        agent_fraction: float | None = None,
     ) -> tuple[torch.Tensor, list[StepInput]]:
         """A batch of ``episodes * per_episode`` labelled frames.
+
+        Episodes are drawn in proportion to their length; with ``agent_fraction``, agent-driven
+        (DAgger) records get that share of the draws in total (when there are any).
 
         Returns:
             frames (F, 3, S, S) float in [-1, 1] on the model's device, and the steps indexing it.
@@ -81,6 +89,11 @@ class ImitationDataset:
         eos = special_id(model.tokenizer, EOS)
         index = {c: i for i, c in enumerate(all_commands(cfg.turn_unit, cfg.max_repeat))}
         weights = np.array([len(r.frames) for r in self.records], float)
+        is_agent = np.array([r.driver == "agent" for r in self.records])
+        weights /= weights.sum()
+        if agent_fraction is not None and is_agent.any() and (~is_agent).any():
+            weights[is_agent] *= agent_fraction / weights[is_agent].sum()
+            weights[~is_agent] *= (1 - agent_fraction) / weights[~is_agent].sum()
         picks = rng.choice(len(self.records), size=episodes, p=weights / weights.sum())
         rows: list[np.ndarray] = []
         steps: list[StepInput] = []

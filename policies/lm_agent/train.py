@@ -87,9 +87,10 @@ def train_step(
     rng: np.random.Generator,
     batch_episodes: int = 8,
     per_episode: int = 4,
+    agent_fraction: float | None = None,
 ) -> float:
     """One optimiser step on a batch drawn with ``rng``; returns the loss."""
-    frames, steps = dataset.batch(model, rng, batch_episodes, per_episode)
+    frames, steps = dataset.batch(model, rng, batch_episodes, per_episode, agent_fraction)
     loss = model.loss(frames, steps)
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -305,7 +306,13 @@ class Trainer:
                     g["lr"] = _lr(step, total, a.lr if r == 0 else a.dagger_lr)
                 losses.append(
                     train_step(
-                        self.model, self.opt, self.dataset, rng, a.batch_episodes, a.per_episode
+                        self.model,
+                        self.opt,
+                        self.dataset,
+                        rng,
+                        a.batch_episodes,
+                        a.per_episode,
+                        a.dagger_fraction if r > 0 else None,
                     )
                 )
                 if step % 20 == 0:
@@ -402,6 +409,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="cap agent-driven episodes at this many steps",
     )
     g.add_argument("--shadow-frame-size", type=int, default=16)
+    g.add_argument(
+        "--dagger-fraction",
+        type=float,
+        default=0.5,
+        help="share of agent-driven episodes in the batches of rounds > 0",
+    )
     g.add_argument("--max-steps", type=int, default=None, help="env step cap (world default)")
     g.add_argument("--eval-episodes", type=int, default=0, help="val_unseen episodes at the end")
     o = p.add_argument_group("optimisation")
