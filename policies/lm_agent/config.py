@@ -38,6 +38,8 @@ class LMAgentConfig:
             the current frame's visual tokens alone), which grounds the frame encoder early.
         history_grad: back-propagate into the frame encoder through history frames too (False:
             only through current frames, a third of the encoder's training cost).
+        stop_loss_weight: training weight of answers whose label is "stop" (about 2% of the
+            oracle's frames; without extra weight a small model never learns to stop).
     """
 
     frame_size: int = 64
@@ -56,6 +58,7 @@ class LMAgentConfig:
     constrained: bool = False
     aux_loss_weight: float = 0.5
     history_grad: bool = False
+    stop_loss_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.frame_size < 16 or self.frame_size % 8:
@@ -80,6 +83,8 @@ class LMAgentConfig:
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
         check_turn_unit(self.turn_unit)
+        if self.stop_loss_weight <= 0:
+            raise ConfigError(f"stop_loss_weight must be > 0, got {self.stop_loss_weight}")
         if self.aux_loss_weight < 0:
             raise ConfigError(f"aux_loss_weight must be >= 0, got {self.aux_loss_weight}")
         if not 1 <= self.max_repeat <= 3:

@@ -169,8 +169,16 @@ class LMNavModel(nn.Module):
             mask[i, : len(x)] = 1
             lab[i, : len(y)] = torch.as_tensor(y, device=self.device)
         pos = torch.arange(length, device=self.device).expand(len(seqs), -1)
-        out = self.lm(inputs_embeds=emb, attention_mask=mask, position_ids=pos, labels=lab)
-        return out.loss if aux is None else out.loss + self.config.aux_loss_weight * aux
+        logits = self.lm(inputs_embeds=emb, attention_mask=mask, position_ids=pos).logits
+        ce = nn.functional.cross_entropy(
+            logits[:, :-1].transpose(1, 2), lab[:, 1:], ignore_index=-100, reduction="none"
+        )  # (B, L-1)
+        w = torch.tensor(
+            [self.config.stop_loss_weight if s.command == 0 else 1.0 for s in steps],
+            device=self.device,
+        )[:, None] * (lab[:, 1:] != -100)
+        lm_loss = (ce * w).sum() / w.sum()
+        return lm_loss if aux is None else lm_loss + self.config.aux_loss_weight * aux
 
     def _train_features(self, frames: torch.Tensor, steps: Sequence[StepInput]) -> torch.Tensor:
         """Features of every frame; with ``history_grad`` False, frames that are only ever
@@ -196,7 +204,9 @@ class LMNavModel(nn.Module):
         idx = torch.as_tensor([s.current for s in with_cmd], dtype=torch.long, device=feats.device)
         logits = self.aux_head(self.encoder.current_tokens(feats[idx]).flatten(1))
         target = torch.as_tensor([s.command for s in with_cmd], device=feats.device)
-        return nn.functional.cross_entropy(logits, target)
+        weight = torch.ones(logits.shape[1], device=feats.device)
+        weight[0] = self.config.stop_loss_weight  # all_commands()[0] is STOP
+        return nn.functional.cross_entropy(logits, target, weight=weight)
 
     @torch.no_grad()
     def generate(

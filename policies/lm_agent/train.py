@@ -232,6 +232,7 @@ class Trainer:
                 "train_episodes_pool",
                 "train_path_m_mean",
                 "resumed",
+                "commands",
             )
         } | {"frames": self.dataset.num_frames, "episodes": len(self.dataset.records)}
 
