@@ -28,8 +28,8 @@ from evaluation.harness.config import CLEAN, UNWRAPPED, EvalConfig
 from flowdec.errors import ConfigError, FlowDecError
 
 DEMO_CORRUPTIONS: tuple[str, ...] = (CLEAN, "gaussian_noise", "fog", "contrast")
-DEMO_EPISODES = 5
-DEMO_MAX_STEPS = 150
+DEMO_EPISODES = 4
+DEMO_MAX_STEPS = 120
 #: Warp error on the first few episodes of each arm only (it costs about an env step per step).
 DEMO_WARP_EPISODES = 3
 #: Decorruptors the demo tries, in order; missing ones are reported and skipped.
