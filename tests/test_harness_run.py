@@ -240,9 +240,10 @@ def test_manifest_hashes_checkpoints_given_to_arms(tmp_path):
     with pytest.raises(EpisodeError, match="TypeError.*checkpoint"):  # the fake takes none
         run_eval(cfg, tmp_path / "run", progress=False)
     manifest = read_manifest(tmp_path / "run")
-    hashes = {k.rsplit("/", 1)[-1]: v for k, v in manifest["checkpoints"].items()}
-    assert hashes["model.safetensors"] == sha256_file(ckpt / "model.safetensors")
-    assert "config.json" in hashes and manifest["code"]["commit"]
+    hashes = manifest["checkpoints"]
+    model = str((ckpt / "model.safetensors").resolve())
+    assert hashes[model] == sha256_file(ckpt / "model.safetensors")
+    assert str((ckpt / "config.json").resolve()) in hashes and manifest["code"]["commit"]
 
 
 def test_resume_refuses_changed_checkpoints(tmp_path):
