@@ -1,5 +1,6 @@
-"""Baseline decorruptors a user would try first; importing this package registers them in
-:data:`flowdec.decorruptor.DECORRUPTORS` as "nlm", "bilateral" and "median"."""
+"""Baseline decorruptors; importing this package registers them in
+:data:`flowdec.decorruptor.DECORRUPTORS`: the classical "nlm", "bilateral" and "median", and the
+Dec-DPM-style latent diffusion baseline "dec-dpm" (imported only when it is built)."""
 
 from flowdec.baselines.classical import (
     BilateralConfig,
@@ -9,6 +10,16 @@ from flowdec.baselines.classical import (
     NLMConfig,
     NLMDecorruptor,
 )
+from flowdec.decorruptor import DECORRUPTORS
+
+
+def _dec_dpm(**kwargs):
+    from flowdec.baselines.dpm import load_dec_dpm
+
+    return load_dec_dpm(**kwargs)
+
+
+DECORRUPTORS.register("dec-dpm", _dec_dpm)
 
 __all__ = [
     "BilateralConfig",
