@@ -6,6 +6,9 @@ Public API (everything else is an implementation detail):
 - :func:`parse_action`, :class:`ParsedAction` -- LLM action text to atomic actions.
 - :class:`Decorruptor`, :class:`IdentityDecorruptor` -- the decorruptor interface.
 - :func:`install`, :func:`observe` -- one call to put a decorruptor in an agent's observation path.
+- :class:`FlowDec`, :class:`FlowDecConfig` -- the model (``FlowDec.from_pretrained()`` loads the
+  shipped default); :class:`ActionCentroids` (eq. 11); :class:`LatentCodec` (any diffusers
+  AutoencoderKL). These import torch, so they load on first use.
 - Errors: :class:`FlowDecError`, :class:`FrameError`, :class:`ActionParseError`,
   :class:`CheckpointError`, :class:`ConfigError`, :class:`RegistryError`.
 """
@@ -34,16 +37,37 @@ from flowdec.plugins import (
 
 __version__ = "0.1.0"
 
+#: Public names that import torch, loaded on first access (``import flowdec`` stays light).
+_LAZY = {
+    "FlowDec": "flowdec.filter",
+    "FlowDecConfig": "flowdec.filter",
+    "ActionCentroids": "flowdec.centroids",
+    "LatentCodec": "flowdec.codec",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'flowdec' has no attribute {name!r}")
+
+
 __all__ = [
+    "ActionCentroids",
     "ActionCommand",
     "ActionParseError",
     "AtomicAction",
     "CheckpointError",
     "ConfigError",
     "Decorruptor",
+    "FlowDec",
+    "FlowDecConfig",
     "FlowDecError",
     "FrameError",
     "IdentityDecorruptor",
+    "LatentCodec",
     "ParsedAction",
     "RegistryError",
     "check_frame",

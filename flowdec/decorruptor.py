@@ -87,5 +87,7 @@ class IdentityDecorruptor(Decorruptor):
 
 #: Decorruptor factories by name: ``DECORRUPTORS.get(name)(**kwargs) -> Decorruptor``.
 #: The harness and CLI also accept an import path ``package.module:Class``.
-DECORRUPTORS = Registry("decorruptor")
+#: The built-ins register when their modules are first needed: the baselines ("nlm", "bilateral",
+#: "median", "dec-dpm") and FlowDec ("flowdec", "flowdec-c1").
+DECORRUPTORS = Registry("decorruptor", builtin_modules=("flowdec.baselines", "flowdec.filter"))
 DECORRUPTORS.register("identity", IdentityDecorruptor)

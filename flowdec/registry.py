@@ -18,9 +18,19 @@ T = TypeVar("T")
 class Registry(Generic[T]):
     """Names mapped to objects of one kind (``kind`` appears in error messages)."""
 
-    def __init__(self, kind: str):
+    def __init__(self, kind: str, builtin_modules: tuple[str, ...] = ()):
+        """``builtin_modules`` register the built-in entries when imported; they are imported on
+        the first lookup of an unknown name or listing, so heavy ones (torch) load only if used."""
         self.kind = kind
         self._items: dict[str, T] = {}
+        self._builtin_modules = builtin_modules
+        self._builtins_loaded = not builtin_modules
+
+    def _load_builtins(self) -> None:
+        if not self._builtins_loaded:
+            self._builtins_loaded = True
+            for module_name in self._builtin_modules:
+                importlib.import_module(module_name)
 
     def register(self, name: str, obj: T | None = None) -> Callable[[T], T] | T:
         """Register ``obj`` under ``name``; without ``obj``, return a decorator."""
@@ -43,6 +53,8 @@ class Registry(Generic[T]):
 
     def get(self, name: str) -> T:
         """The object registered as ``name``; unknown names raise :class:`RegistryError`."""
+        if name not in self._items:
+            self._load_builtins()
         try:
             return self._items[name]
         except KeyError:
@@ -61,6 +73,8 @@ class Registry(Generic[T]):
         return self.get(name_or_path)
 
     def names(self) -> list[str]:
+        """Every registered name, built-ins included."""
+        self._load_builtins()
         return sorted(self._items)
 
     def __contains__(self, name: object) -> bool:

@@ -1,0 +1,35 @@
+"""One contract over every registered decorruptor: shape and dtype kept, two instances built alike
+give the same episode, temporal context accepted. A built-in without shipped weights must say how
+to train it."""
+
+import numpy as np
+import pytest
+
+from flowdec import AtomicAction, CheckpointError
+from flowdec.decorruptor import DECORRUPTORS
+
+UNSHIPPED = {"dec-dpm"}  # no weights in the repository yet
+
+
+def _episode(decorruptor, frames):
+    decorruptor.reset()
+    actions = [None, AtomicAction.FORWARD_25, AtomicAction.TURN_LEFT_15]
+    return [decorruptor.decorrupt(f, a) for f, a in zip(frames, actions, strict=True)]
+
+
+@pytest.mark.parametrize("name", sorted(set(DECORRUPTORS.names()) - UNSHIPPED))
+def test_registered_decorruptor_contract(name):
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for _ in range(3)]
+    first = _episode(DECORRUPTORS.get(name)(), frames)
+    again = _episode(DECORRUPTORS.get(name)(), frames)
+    for out, frame in zip(first, frames, strict=True):
+        assert out.shape == frame.shape and out.dtype == np.uint8
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", sorted(UNSHIPPED))
+def test_unshipped_builtin_explains_how_to_train(name):
+    with pytest.raises(CheckpointError, match="train"):
+        DECORRUPTORS.get(name)()
