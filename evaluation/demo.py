@@ -34,6 +34,8 @@ DEMO_MAX_STEPS = 120
 DEMO_WARP_EPISODES = 3
 #: Decorruptors the demo tries, in order; missing ones are reported and skipped.
 DEMO_DECORRUPTORS: tuple[str, ...] = ("flowdec", "nlm")
+#: FlowDec with 5 Euler steps, the paper's fast setting (about as good as 20, a quarter the cost).
+DEMO_DECORRUPTOR_KWARGS: dict[str, dict] = {"flowdec": {"steps": 5}}
 #: Agents the demo tries, best first.
 DEMO_AGENTS: tuple[str, ...] = ("lm-agent", "oracle-text", "random-text")
 #: The world the demo runs in (the embedded default).
@@ -132,6 +134,7 @@ def demo_config(args: argparse.Namespace) -> tuple[EvalConfig, list[str]]:
         episode_source=DEMO_EPISODE_SOURCE,
         torch_threads=max(1, (os.cpu_count() or 1) // max(1, args.workers)),
         warp_episodes=DEMO_WARP_EPISODES,
+        decorruptor_kwargs={k: dict(v) for k, v in DEMO_DECORRUPTOR_KWARGS.items()},
     )
     cfg, notes = choose_agent(base, args.agent)
     decs, more = choose_decorruptors(cfg, args.decorruptors)
