@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import sys
 import time
@@ -28,6 +27,7 @@ from flowdec.baselines.dpm import DecDPM, DPMConfig, DPMModel
 from flowdec.codec import DEFAULT_CODEC_DIR, LatentCodec
 from flowdec.errors import ConfigError
 from flowdec.training import frames as frame_sources
+from flowdec.training.train_codec import lr_at
 from flowdec.training.trainer_state import load_training_state, save_training_state
 from flowdec.velocity import VelocityNetConfig
 
@@ -84,13 +84,6 @@ def _frames(args: argparse.Namespace, size: int) -> tuple[np.ndarray, dict[str, 
     return np.concatenate(parts), sources
 
 
-def _lr(step: int, args: argparse.Namespace) -> float:
-    if step < args.warmup:
-        return args.lr * (step + 1) / args.warmup
-    t = min(1.0, (step - args.warmup) / max(1, args.steps - args.warmup))
-    return args.min_lr + 0.5 * (args.lr - args.min_lr) * (1 + math.cos(math.pi * t))
-
-
 def run(args: argparse.Namespace) -> int:
     t0 = time.time()
     if args.threads:
@@ -131,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     running = None
     while step < args.steps:
         for g in opt.param_groups:
-            g["lr"] = _lr(step, args)
+            g["lr"] = lr_at(step, args)
         idx = rng.integers(0, len(frames), size=args.batch_size)
         clean01 = torch.from_numpy(frames[idx]).permute(0, 3, 1, 2).float() / 255.0
         cor01 = corruptor.corrupt(clean01, gen)
@@ -150,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         bar.update(1)
         bar.set_postfix(loss=f"{running:.4f}")
         if step % 50 == 0 or step == args.steps:
-            log.append({"step": step, "loss": round(running, 6), "lr": _lr(step - 1, args)})
+            log.append({"step": step, "loss": round(running, 6), "lr": lr_at(step - 1, args)})
         if step % args.save_every == 0 or step == args.steps:
             dec.save_pretrained(ckpt)
             wall = wall_before + time.time() - t0
