@@ -205,15 +205,10 @@ class ActionCentroids:
     @classmethod
     def load(cls, folder: str | Path) -> ActionCentroids:
         """Read what :meth:`save` wrote; bad or mismatched files raise CheckpointError."""
-        from flowdec.checkpoint import load_tensors, read_json
+        from flowdec.checkpoint import load_tensors, read_versioned_json
 
         folder = Path(folder)
-        meta = read_json(folder / JSON_FILE)
-        if meta.get("format_version") != CENTROIDS_FORMAT_VERSION:
-            raise CheckpointError(
-                f"{folder / JSON_FILE}: centroids format_version {meta.get('format_version')!r}, "
-                f"this FlowDec reads {CENTROIDS_FORMAT_VERSION}"
-            )
+        meta = read_versioned_json(folder / JSON_FILE, CENTROIDS_FORMAT_VERSION, what="centroids")
         shape = tuple(meta["shape"]) if meta.get("shape") else None
         tensors = load_tensors(folder / TENSOR_FILE)
         name = folder / TENSOR_FILE

@@ -43,6 +43,21 @@ def read_json(path: str | Path) -> dict:
     return data
 
 
+def read_versioned_json(
+    path: str | Path, version: int, format_name: str | None = None, what: str = "checkpoint"
+) -> dict:
+    """:func:`read_json`, then check its ``format`` (when given) and ``format_version`` fields."""
+    meta = read_json(path)
+    if format_name is not None and meta.get("format") != format_name:
+        raise CheckpointError(f"{path} is not a FlowDec {what} config (format != {format_name!r})")
+    if meta.get("format_version") != version:
+        raise CheckpointError(
+            f"{path}: {what} format_version {meta.get('format_version')!r}, this FlowDec reads "
+            f"{version}"
+        )
+    return meta
+
+
 def save_tensors(
     path: str | Path, tensors: Mapping[str, torch.Tensor], metadata: dict[str, str] | None = None
 ) -> None:

@@ -384,20 +384,10 @@ class LatentCodec(nn.Module):
 
 def load_codec_config(folder: str | Path) -> CodecConfig:
     """Read and validate ``folder/config.json``; raises CheckpointError if it is missing or bad."""
+    from flowdec.checkpoint import read_versioned_json
+
     path = Path(folder) / CONFIG_NAME
-    if not path.is_file():
-        raise CheckpointError(f"codec config {path} is missing")
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"codec config {path} is not valid JSON: {exc}") from exc
-    if not isinstance(meta, dict) or meta.get("format") != CODEC_FORMAT:
-        raise CheckpointError(f"{path} is not a FlowDec codec config (format != {CODEC_FORMAT!r})")
-    if meta.get("format_version") != CODEC_FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path} has format_version {meta.get('format_version')}, "
-            f"this FlowDec reads {CODEC_FORMAT_VERSION}"
-        )
+    meta = read_versioned_json(path, CODEC_FORMAT_VERSION, CODEC_FORMAT, "codec")
     try:
         return CodecConfig.from_dict(meta["config"])
     except (KeyError, TypeError, ConfigError) as exc:

@@ -546,21 +546,14 @@ class FlowDec(Decorruptor):
         ``overrides`` replace :class:`FlowDecConfig` fields (e.g. ``steps=5``, ``device="cuda"``).
         A missing, truncated or mismatched file raises :class:`CheckpointError` naming it.
         """
-        from flowdec.checkpoint import FORMAT_VERSION, load_module_state, read_json
+        from flowdec.checkpoint import FORMAT_VERSION, load_module_state, read_versioned_json
         from flowdec.codec import LatentCodec
         from flowdec.velocity import VelocityNet, VelocityNetConfig
 
         folder = Path(folder) if folder is not None else DEFAULT_MODEL_DIR
         if not folder.is_dir():
             raise CheckpointError(f"FlowDec model folder {folder} does not exist")
-        meta = read_json(folder / CONFIG_FILE)
-        if meta.get("format") != MODEL_FORMAT:
-            raise CheckpointError(f"{folder / CONFIG_FILE} is not a FlowDec model config")
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise CheckpointError(
-                f"{folder / CONFIG_FILE} has format_version {meta.get('format_version')!r}, "
-                f"this FlowDec reads {FORMAT_VERSION}"
-            )
+        meta = read_versioned_json(folder / CONFIG_FILE, FORMAT_VERSION, MODEL_FORMAT, "model")
         try:
             saved = FlowDecConfig.from_dict(meta["flowdec"])
             net_config = VelocityNetConfig.from_dict(meta["velocity"])

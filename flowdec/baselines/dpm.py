@@ -22,7 +22,12 @@ import torch
 from torch import nn
 
 from flowdec.actions import AtomicAction
-from flowdec.checkpoint import load_module_state, read_json, save_module_state, write_json
+from flowdec.checkpoint import (
+    load_module_state,
+    read_versioned_json,
+    save_module_state,
+    write_json,
+)
 from flowdec.codec import LatentCodec, frames_to_tensor, tensor_to_frames
 from flowdec.decorruptor import Decorruptor
 from flowdec.errors import CheckpointError, ConfigError
@@ -208,14 +213,7 @@ class DecDPM(Decorruptor):
     def from_pretrained(cls, folder: str | Path, device: str | torch.device = "cpu") -> DecDPM:
         """Load a folder written by :meth:`save_pretrained`; bad files raise CheckpointError."""
         folder = Path(folder)
-        meta = read_json(folder / CONFIG_NAME)
-        if meta.get("format") != DPM_FORMAT:
-            raise CheckpointError(f"{folder / CONFIG_NAME} is not a {DPM_FORMAT} config")
-        if meta.get("format_version") != DPM_FORMAT_VERSION:
-            raise CheckpointError(
-                f"{folder / CONFIG_NAME} has format_version {meta.get('format_version')}, "
-                f"this FlowDec reads {DPM_FORMAT_VERSION}"
-            )
+        meta = read_versioned_json(folder / CONFIG_NAME, DPM_FORMAT_VERSION, DPM_FORMAT, "Dec-DPM")
         try:
             config = DPMConfig.from_dict(meta["config"])
         except (KeyError, TypeError, ConfigError) as exc:
