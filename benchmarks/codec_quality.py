@@ -1,4 +1,5 @@
-"""Codec quality and speed: PSNR on seen and unseen frames against a constant mean frame, and
+"""Codec quality and speed: PSNR on seen and unseen frames against a constant mean frame and
+bicubic thumbnails of the latent grid's size (what a codec must beat to be worth its latents), and
 milliseconds per encode / decode of one frame (median of N runs) at 128x128 and 224x224.
 
     python benchmarks/codec_quality.py                      # the shipped default codec
@@ -18,6 +19,7 @@ import statistics
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -31,19 +33,34 @@ def psnr_per_frame(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return 10 * torch.log10(4.0 / mse)
 
 
+def thumbnail(frame: np.ndarray, side: int) -> np.ndarray:
+    """Area-downsample an HxWx3 uint8 frame to side x side and upsample it back bicubically."""
+    h, w = frame.shape[:2]
+    small = cv2.resize(frame, (side, side), interpolation=cv2.INTER_AREA)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+
+
 @torch.no_grad()
-def quality(codec: LatentCodec, frames: np.ndarray, mean_frame: torch.Tensor) -> dict:
+def quality(
+    codec: LatentCodec, frames: np.ndarray, mean_frame: torch.Tensor, thumb_sides=(16, 32)
+) -> dict:
     rec, base = [], []
+    thumbs: dict[int, list[torch.Tensor]] = {s: [] for s in thumb_sides}
     for i in range(0, len(frames), 32):
-        x = frames_to_tensor(frames[i : i + 32])
+        chunk = frames[i : i + 32]
+        x = frames_to_tensor(chunk)
         rec.append(psnr_per_frame(codec(x), x))
         base.append(psnr_per_frame(mean_frame.expand_as(x), x))
+        for s in thumb_sides:
+            t = frames_to_tensor(np.stack([thumbnail(f, s) for f in chunk]))
+            thumbs[s].append(psnr_per_frame(t, x))
     r, b = torch.cat(rec), torch.cat(base)
     return {
         "frames": len(frames),
         "codec_psnr": round(float(r.mean()), 2),
         "codec_psnr_p10": round(float(r.quantile(0.1)), 2),
         "mean_frame_psnr": round(float(b.mean()), 2),
+        **{f"thumbnail{s}_psnr": round(float(torch.cat(v).mean()), 2) for s, v in thumbs.items()},
     }
 
 

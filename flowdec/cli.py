@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-codec": ("flowdec.training.train_codec", "train the compact VAE codec"),
     "train-flow": ("flowdec.training.train_flow", "train the FlowDec velocity network"),
     "centroids": ("flowdec.training.build_centroids", "compute action centroids (eq. 11)"),
+    "calibrate": ("flowdec.training.calibrate", "set w_theta from clean held-out pairs"),
     "train-dpm": ("flowdec.training.train_dpm", "train the Dec-DPM-style diffusion baseline"),
 }
 

@@ -57,9 +57,9 @@ class CodecConfig:
 
     frame_size: int = 128
     in_channels: int = 3
-    block_out_channels: tuple[int, ...] = (16, 32, 64, 64)
+    block_out_channels: tuple[int, ...] = (16, 32, 64)
     layers_per_block: int = 1
-    latent_channels: int = 8
+    latent_channels: int = 4
     norm_num_groups: int = 8
     act_fn: str = "silu"
     mid_block_add_attention: bool = False
@@ -129,11 +129,14 @@ class CodecConfig:
 
 
 def default_codec_config() -> CodecConfig:
-    """The compact default: factor 8, 8 latent channels (128x128 -> 8x16x16), no attention.
+    """The compact default: factor 4, 4 latent channels (128x128 -> 4x32x32), no attention.
 
-    ~0.95M parameters; encode + decode of one 128x128 frame ~21 ms on 2 CPU cores (idle machine).
-    Chosen for 2 CPU cores (see ``benchmarks/codec_quality.py`` and the model card): the velocity
-    net runs on 16x16 latents, and 8 channels buy back the detail a factor-8 codec loses.
+    ~0.65M parameters; encode + decode of one 128x128 frame ~22 ms on 2 CPU cores (idle machine).
+    Why factor 4 and not Stable Diffusion's 8: the paper's latent grid is 28x28 (224x224 frames),
+    and a 128x128 frame at factor 8 leaves a 16x16 grid, whose information budget caps quality
+    (a bicubic 16x16 thumbnail scores 24.4 dB on unseen scenes, a 32x32 one 27.0 dB; the previous
+    factor-8, 8-channel default reached 20.2 dB). 4x32x32 is the paper's latent shape at our frame
+    size. See ``benchmarks/codec_quality.py`` and the model card.
     """
     return CodecConfig()
 

@@ -60,7 +60,9 @@ class FlowDecConfig:
     Attributes:
         t_theta: eq. 14's noise share of the start point.
         steps: Euler steps over [0, 1] (20 default; 5 and 10 are the faster settings).
-        w_theta: eq. 12 distance at or below which the c1 output is kept.
+        w_theta: eq. 12 distance at or below which the c1 output is kept. 0.25 is the paper's
+            value for its latent space; ``flowdec calibrate`` sets a model's own threshold from
+            clean held-out pairs (eq. 12 is about 1 on a clean pair, so 0.25 runs c3 always).
         seed: seed of the FlowDec's noise generator.
         temporal_filter: False runs c1 only (no centroid check, no c3): "flowdec-c1".
         device: "cpu", "cuda", "cuda:1", ...

@@ -13,10 +13,10 @@ the fastest frequency and all embeddings would look alike. We therefore feed ``t
 (``time_scale = 1000`` by default; set it to 1 to reproduce the release, which feeds t directly).
 
 Why UNet2DModel and not our own: it is tested, supports the class embedding we need, runs on the
-CPU and CUDA, and its config round-trips. The default ``(32, 64, 128)`` channels with one layer
-per block and attention only at the lowest resolution cost ~7 ms per evaluation at batch 1 on
-4x16x16 latents on 2 CPU cores (~11 ms on 4x28x28), so 5 Euler steps plus the codec fit in
-100 ms per 128x128 frame (see ``benchmarks/latency.py``).
+CPU and CUDA, and its config round-trips. The default ``(32, 64, 96)`` channels with one layer
+per block and attention only at the lowest resolution (8x8) cost ~13 ms per evaluation at batch 1
+on the default codec's 4x32x32 latents on 2 CPU cores ((32, 64, 128): ~16 ms), so 5 Euler steps
+plus the codec (~22 ms) fit in 100 ms per 128x128 frame (see ``benchmarks/latency.py``).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ class VelocityNetConfig:
     """
 
     latent_channels: int = 4
-    block_out_channels: tuple[int, ...] = (32, 64, 128)
+    block_out_channels: tuple[int, ...] = (32, 64, 96)
     layers_per_block: int = 1
     attention: bool = True
     num_action_ids: int = NUM_IDS

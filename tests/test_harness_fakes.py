@@ -205,8 +205,11 @@ def missing_weights(device: str = "cpu"):
     raise CheckpointError("fake model folder /nowhere does not exist")
 
 
-def untrained_flowdec(device: str = "cpu", temporal: bool = True, steps: int = 2):
-    """FlowDec with random weights and synthetic centroids: real code paths, tiny and fast."""
+def untrained_flowdec(
+    device: str = "cpu", temporal: bool = True, steps: int = 2, frame_size: int = 32
+):
+    """FlowDec with random weights and synthetic centroids for ``frame_size`` frames: real code
+    paths, tiny and fast."""
     from flowdec.centroids import ActionCentroids
     from flowdec.codec import LatentCodec, default_codec_config
     from flowdec.filter import FlowDec, FlowDecConfig
@@ -227,7 +230,8 @@ def untrained_flowdec(device: str = "cpu", temporal: bool = True, steps: int = 2
         centroids = ActionCentroids()
         rng = np.random.default_rng(0)
         for a in AtomicAction:
-            centroids.update(a, rng.normal(size=(4, codec.latent_channels, 4, 4)))
+            shape = codec.latent_shape((frame_size, frame_size))
+            centroids.update(a, rng.normal(size=(4, *shape)))
     config = FlowDecConfig(steps=steps, temporal_filter=temporal, device=device, w_theta=0.0)
     return FlowDec(codec, net, centroids, config)
 

@@ -223,7 +223,7 @@ def test_time_varying_corruption_switches_mid_episode(tmp_path):
 
 
 def test_manifest_hashes_checkpoints_given_to_arms(tmp_path):
-    from evaluation.harness.manifest import sha256_file
+    from flowdec.checkpoint import sha256_file
 
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()

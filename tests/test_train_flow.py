@@ -206,3 +206,20 @@ def test_init_warm_starts_from_another_model(tmp_path):
     b = FlowDec.from_pretrained(tmp_path / "b").net.state_dict()
     assert all(torch.allclose(a[k], b[k], atol=1e-8) for k in a)
     assert '"init"' in (tmp_path / "b" / "training.json").read_text()
+
+
+def test_encoded_pool_cache_round_trips_and_checks_its_key(tmp_path):
+    from flowdec.training.train_flow import load_latent_pool, save_latent_pool
+
+    data = encode_pairs(pairs(8), codec(), noise, aug_variants=2, progress=False)
+    key = {"codec_sha256": "abc", "data": ["d"], "max_pairs": 8, "aug_variants": 2, "seed": 0}
+    path = tmp_path / "pool.safetensors"
+    save_latent_pool(path, data, key)
+    back = load_latent_pool(path, key)
+    assert back is not None and back.frame_hw == data.frame_hw and back.frames_cur is None
+    for name in ("action_ids", "z_cur", "z_prev", "aug_cur", "aug_prev"):
+        assert torch.equal(getattr(back, name), getattr(data, name))
+    assert load_latent_pool(path, {**key, "aug_variants": 3}) is None  # other settings
+    assert load_latent_pool(tmp_path / "missing.safetensors", key) is None
+    path.write_bytes(b"not a safetensors file")
+    assert load_latent_pool(path, key) is None  # unreadable cache: encode again

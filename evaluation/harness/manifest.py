@@ -6,7 +6,6 @@ its config and episode list match the manifest, so results of two different runs
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -18,6 +17,7 @@ from typing import Any
 
 from evaluation.harness.config import EvalConfig
 from evaluation.harness.units import Unit, arms
+from flowdec.checkpoint import sha256_file
 from flowdec.errors import ConfigError
 
 MANIFEST = "manifest.json"
@@ -48,14 +48,6 @@ def code_version(root: Path | None = None) -> dict[str, Any]:
         return {"commit": commit.stdout.strip(), "dirty": bool(status.stdout.strip())}
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def checkpoint_hashes(

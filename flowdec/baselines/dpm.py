@@ -52,7 +52,7 @@ class DPMConfig:
         seed: seed of the initial noise of every frame.
     """
 
-    unet: VelocityNetConfig = field(default_factory=lambda: VelocityNetConfig(latent_channels=8))
+    unet: VelocityNetConfig = field(default_factory=VelocityNetConfig)
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"
     num_inference_steps: int = 5

@@ -8,7 +8,7 @@ drawn per sample with the appendix schedule, and synthetic training corruptions
 never the evaluation corruptions). c3's ``z_prev_denoised`` is the model's own no-grad c1
 decorruption of the *previous* augmented latent (eq. 14 start, ``--rollout-steps`` Euler steps).
 
-Speed on CPUs: encoding augmented frames costs far more than a U-Net step on 16x16 latents, so by
+Speed on CPUs: encoding augmented frames costs far more than a U-Net step on 4x32x32 latents, so by
 default ``--aug-variants K`` corrupted versions of every pair are encoded once into a latent pool
 and training samples (pair, variant) from it with fresh noise, times and conditions each step.
 ``--aug-variants 0`` corrupts and encodes afresh every step (the faithful setting; use it on a GPU).
@@ -53,6 +53,7 @@ from flowdec.checkpoint import (
     read_json,
     save_module_state,
     save_tensors,
+    sha256_file,
     unflatten_optimizer_state,
     write_json,
 )
@@ -267,6 +268,46 @@ def encode_pairs(
         frames_prev=torch.cat(fp) if fp else None,
         frame_hw=hw,
     )
+
+
+POOL_FILE = "latent_pool.safetensors"
+
+
+def save_latent_pool(path: str | Path, data: LatentPairs, key: dict) -> None:
+    """Cache encoded pairs (all tensors, float latents) with the ``key`` that produced them."""
+    tensors = {
+        name: getattr(data, name)
+        for name in (
+            "action_ids",
+            "z_cur",
+            "z_prev",
+            "aug_cur",
+            "aug_prev",
+            "frames_cur",
+            "frames_prev",
+        )
+        if getattr(data, name) is not None
+    }
+    meta = {"key": json.dumps(key, sort_keys=True), "frame_hw": json.dumps(list(data.frame_hw))}
+    save_tensors(path, tensors, metadata=meta)
+
+
+def load_latent_pool(path: str | Path, key: dict) -> LatentPairs | None:
+    """The cached pool at ``path`` if it was made with ``key`` (same codec, data, settings)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except Exception:  # unreadable cache: encode again
+        return None
+    if meta.get("key") != json.dumps(key, sort_keys=True):
+        return None
+    t = load_tensors(path)
+    return LatentPairs(**t, frame_hw=tuple(json.loads(meta["frame_hw"])))
 
 
 def centroids_from_latents(data: LatentPairs) -> ActionCentroids:
@@ -696,7 +737,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-pairs", type=int, default=32)
     p.add_argument("--checkpoint-every", type=int, default=200)
     p.add_argument("--log-every", type=int, default=20)
-    p.add_argument("--channels", default="32,64,128", help="U-Net block_out_channels")
+    p.add_argument(
+        "--channels",
+        default=",".join(str(c) for c in VelocityNetConfig().block_out_channels),
+        help="U-Net block_out_channels (default: VelocityNetConfig's)",
+    )
     p.add_argument("--layers-per-block", type=int, default=1)
     p.add_argument("--no-attention", action="store_true")
     p.add_argument("--infer-steps", type=int, default=20, help="Euler steps saved in the config")
@@ -767,17 +812,32 @@ def run(args: argparse.Namespace) -> int:
         attention=not args.no_attention,
     )
     corruptor = default_corruptor(args.seed)
-    data = encode_pairs(
-        _iter_all(args.data, args.seed, args.max_pairs),
-        codec,
-        corruptor,
-        cfg.aug_variants,
-        seed=args.seed,
-        max_pairs=args.max_pairs,
-        device=device,
-        keep_frames=cfg.aug_variants == 0,
-        progress=not args.no_progress,
-    )
+    # the encoded pool is cached beside the train state, so --resume does not encode again
+    pool_key = {
+        "codec_sha256": sha256_file(Path(args.codec or DEFAULT_CODEC_DIR) / "codec.safetensors"),
+        "data": [str(d) for d in args.data],
+        "max_pairs": args.max_pairs,
+        "aug_variants": cfg.aug_variants,
+        "seed": args.seed,
+    }
+    pool_path = Path(args.out) / STATE_DIR / POOL_FILE
+    data = load_latent_pool(pool_path, pool_key) if args.resume else None
+    if data is None:
+        data = encode_pairs(
+            _iter_all(args.data, args.seed, args.max_pairs),
+            codec,
+            corruptor,
+            cfg.aug_variants,
+            seed=args.seed,
+            max_pairs=args.max_pairs,
+            device=device,
+            keep_frames=cfg.aug_variants == 0,
+            progress=not args.no_progress,
+        )
+        pool_path.parent.mkdir(parents=True, exist_ok=True)
+        save_latent_pool(pool_path, data, pool_key)
+    else:
+        print(f"encoded pairs read from {pool_path}", file=sys.stderr)
     command = (
         "flowdec train-flow " + " ".join(shlex.quote(a) for a in sys.argv[2:])
         if len(sys.argv) > 1 and sys.argv[1] == "train-flow"

@@ -14,11 +14,18 @@ from typing import Any
 import numpy as np
 import torch
 
+from flowdec.checkpoint import (
+    flatten_optimizer_state,
+    load_tensors,
+    read_json,
+    save_tensors,
+    unflatten_optimizer_state,
+)
 from flowdec.errors import CheckpointError
 
 STATE_TENSORS = "optimizer.safetensors"
 STATE_JSON = "trainer.json"
-FORMAT = "flowdec-trainer-state"
+FORMAT = "flowdec-trainer-state-v2"
 
 
 def save_training_state(
@@ -30,33 +37,19 @@ def save_training_state(
     scheduler: Any = None,
 ) -> None:
     """Write ``optimizer.safetensors`` and ``trainer.json`` into ``folder`` (atomically each)."""
-    from safetensors.torch import save_file
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    sd = optimizer.state_dict()
-    tensors: dict[str, torch.Tensor] = {}
-    scalars: dict[str, dict[str, Any]] = {}
-    for idx, st in sd["state"].items():
-        for name, value in st.items():
-            if isinstance(value, torch.Tensor):
-                tensors[f"{idx}.{name}"] = value.detach().cpu().reshape(-1).contiguous().clone()
-                scalars.setdefault(str(idx), {})[name] = {"shape": list(value.shape)}
-            else:
-                scalars.setdefault(str(idx), {})[name] = {"value": value}
+    tensors, skeleton = flatten_optimizer_state(optimizer.state_dict())
     if torch_gen is not None:
         tensors["__torch_generator__"] = torch_gen.get_state().clone()
     meta = {
         "format": FORMAT,
-        "param_groups": sd["param_groups"],
-        "state": scalars,
+        "optimizer": skeleton,
         "np_rng": np_rng.bit_generator.state if np_rng is not None else None,
         "scheduler": scheduler.state_dict() if scheduler is not None else None,
         "extra": extra,
     }
-    tmp = folder / (STATE_TENSORS + ".tmp")
-    save_file(tensors, str(tmp))
-    tmp.replace(folder / STATE_TENSORS)
+    save_tensors(folder / STATE_TENSORS, tensors)
     tmp = folder / (STATE_JSON + ".tmp")
     tmp.write_text(json.dumps(meta, default=_json_default) + "\n")
     tmp.replace(folder / STATE_JSON)
@@ -70,40 +63,26 @@ def load_training_state(
     scheduler: Any = None,
 ) -> dict[str, Any]:
     """Restore what :func:`save_training_state` wrote; returns its ``extra`` dict."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     folder = Path(folder)
     js, st = folder / STATE_JSON, folder / STATE_TENSORS
     if not js.is_file() or not st.is_file():
         raise CheckpointError(
             f"training state in {folder} is incomplete ({STATE_JSON}, {STATE_TENSORS})"
         )
-    try:
-        meta = json.loads(js.read_text())
-        tensors = load_file(str(st))
-    except (OSError, ValueError, SafetensorError) as exc:
-        raise CheckpointError(f"training state in {folder} is unreadable: {exc}") from exc
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{js} is not a FlowDec trainer state")
-    state: dict[int, dict[str, Any]] = {}
-    for idx, fields in meta["state"].items():
-        entry: dict[str, Any] = {}
-        for name, info in fields.items():
-            if "shape" in info:
-                key = f"{idx}.{name}"
-                if key not in tensors:
-                    raise CheckpointError(f"{st} lacks optimizer tensor {key}")
-                entry[name] = tensors[key].reshape(info["shape"])
-            else:
-                entry[name] = info["value"]
-        state[int(idx)] = entry
-    groups = meta["param_groups"]
-    for g in groups:
+    meta = read_json(js)
+    tensors = load_tensors(st)
+    if meta.get("format") != FORMAT or "optimizer" not in meta:
+        raise CheckpointError(
+            f"{js} is not a FlowDec trainer state of format {FORMAT!r} "
+            f"(found {meta.get('format')!r}; states of older versions cannot be resumed)"
+        )
+    sd = unflatten_optimizer_state(tensors, meta["optimizer"])
+    for g in sd["param_groups"]:
         if "betas" in g and isinstance(g["betas"], list):
             g["betas"] = tuple(g["betas"])
+    _check_shapes(js, optimizer, sd)
     try:
-        optimizer.load_state_dict({"state": state, "param_groups": groups})
+        optimizer.load_state_dict(sd)
     except (ValueError, KeyError, RuntimeError) as exc:
         raise CheckpointError(f"optimizer state in {folder} does not fit the model: {exc}") from exc
     if np_rng is not None and meta.get("np_rng") is not None:
@@ -113,6 +92,21 @@ def load_training_state(
     if scheduler is not None and meta.get("scheduler") is not None:
         scheduler.load_state_dict(meta["scheduler"])
     return meta.get("extra", {})
+
+
+def _check_shapes(path: Path, optimizer: torch.optim.Optimizer, sd: dict) -> None:
+    """torch only compares parameter counts: refuse per-parameter tensors of the wrong shape."""
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    for idx, entry in sd["state"].items():
+        if idx >= len(params):
+            raise CheckpointError(f"{path}: optimizer state does not fit the model (param {idx})")
+        for name, value in entry.items():
+            if isinstance(value, torch.Tensor) and value.ndim and value.shape != params[idx].shape:
+                raise CheckpointError(
+                    f"{path}: optimizer state does not fit the model: {name} of parameter "
+                    f"{idx} has shape {tuple(value.shape)}, the parameter "
+                    f"{tuple(params[idx].shape)}"
+                )
 
 
 def _json_default(v: Any) -> Any:
