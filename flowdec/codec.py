@@ -134,9 +134,9 @@ def default_codec_config() -> CodecConfig:
     ~0.65M parameters; encode + decode of one 128x128 frame ~22 ms on 2 CPU cores (idle machine).
     Why factor 4 and not Stable Diffusion's 8: the paper's latent grid is 28x28 (224x224 frames),
     and a 128x128 frame at factor 8 leaves a 16x16 grid, whose information budget caps quality
-    (a bicubic 16x16 thumbnail scores 24.1 dB on unseen scenes, a 32x32 one 26.9 dB; the previous
-    factor-8, 8-channel default reached 20.2 dB, this one 31.6 dB). 4x32x32 is the paper's latent shape at our frame
-    size. See ``benchmarks/codec_quality.py`` and the model card.
+    (a bicubic 16x16 thumbnail scores 24.1 dB on unseen scenes, a 32x32 one 26.9 dB; the
+    previous factor-8, 8-channel default reached 20.2 dB, this one 31.6 dB). 4x32x32 is the
+    paper's latent shape at our frame size. See ``benchmarks/codec_quality.py`` and the model card.
     """
     return CodecConfig()
 
