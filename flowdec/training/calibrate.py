@@ -4,7 +4,8 @@ The paper's ``w_theta = 0.25`` belongs to its own latent space. Eq. 12 divides b
 centroid variance, so on a clean pair whose c1 outputs move as the action predicts, ``w`` is about
 1, not 0.25: with that value the c3 pass would run on every frame, clean or not, and double the
 latency. Calibration makes the threshold mean the same thing in any latent space: ``w_theta`` is
-the ``--quantile`` of ``w`` over clean pairs of scenes never trained on, so the c3 pass runs on
+the ``--quantile`` of ``w`` over clean held-out pairs (neither trained on nor used for
+evaluation: the shipped model used val_seen and is evaluated on val_unseen), so the c3 pass runs on
 about ``1 - quantile`` of clean frames and on every frame whose decorrupted motion is less
 plausible than that.
 
@@ -15,7 +16,7 @@ calibration record in the model's ``flowdec_config.json``.
 
 Example::
 
-    flowdec calibrate --model runs/flow --data data/pairs-val_unseen --pairs 512 --write
+    flowdec calibrate --model runs/flow --data data/pairs-val_seen --pairs 512 --write
 """
 
 from __future__ import annotations
@@ -42,10 +43,11 @@ def clean_pair_distances(
     """
     from flowdec.actions import AtomicAction
 
-    if flowdec.centroids is None:
-        raise ConfigError("the model has no action centroids: run `flowdec centroids` first")
-    if not flowdec.config.temporal_filter:
-        raise ConfigError("calibration needs the temporal filter (temporal_filter=True)")
+    if not flowdec.config.temporal_filter or flowdec.centroids is None:
+        raise ConfigError(
+            "calibration needs the temporal filter and its action centroids "
+            "(temporal_filter=True; `flowdec centroids` builds them)"
+        )
     distances: list[float] = []
     buf: list[FramePair] = []
     bar = tqdm(total=max_pairs, desc="calibrate w_theta", unit="pair", disable=not progress)
@@ -110,7 +112,7 @@ def write_calibration(model_dir: str | Path, record: dict) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="FlowDec model folder")
-    p.add_argument("--data", action="append", required=True, help="clean pairs of unseen scenes")
+    p.add_argument("--data", action="append", required=True, help="clean held-out pairs")
     p.add_argument("--pairs", type=int, default=512, help="pairs to measure (STOP excluded)")
     p.add_argument("--quantile", type=float, default=0.9, help="w_theta = this quantile of w")
     p.add_argument("--steps", type=int, default=None, help="Euler steps (default: the model's)")

@@ -16,7 +16,9 @@ and training samples (pair, variant) from it with fresh noise, times and conditi
 AdamW, warm-up then cosine decay from ``--lr`` to ``--lr-min``, optional EMA, gradient clipping.
 Every random draw of step s comes from a generator seeded by (seed, s), so ``--resume`` continues
 exactly. The output folder is a complete FlowDec model (``FlowDec.from_pretrained(out)``), with
-``README.md`` (model card) and ``training.json``; resumable state lives in ``out/train_state``.
+``README.md`` (model card) and ``training.json``; resumable state lives in ``out/train_state``,
+with the encoded pool (``latent_pool.safetensors``, ~100 KB per pair and variant at 4x32x32: delete
+it when the run is done) so that ``--resume`` does not encode again.
 
 Example::
 
