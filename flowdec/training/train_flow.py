@@ -17,8 +17,9 @@ AdamW, warm-up then cosine decay from ``--lr`` to ``--lr-min``, optional EMA, gr
 Every random draw of step s comes from a generator seeded by (seed, s), so ``--resume`` continues
 exactly. The output folder is a complete FlowDec model (``FlowDec.from_pretrained(out)``), with
 ``README.md`` (model card) and ``training.json``; resumable state lives in ``out/train_state``,
-with the encoded pool (``latent_pool.safetensors``, ~100 KB per pair and variant at 4x32x32: delete
-it when the run is done) so that ``--resume`` does not encode again.
+with the encoded pool (``latent_pool.safetensors``: 32 KB per pair plus 32 KB per variant at
+4x32x32, 590 MB for 6,000 pairs x 2 variants; delete it when the run is done), so that
+``--resume`` does not encode again.
 
 Example::
 
