@@ -110,6 +110,7 @@ def main(argv=None) -> int:
     p.add_argument("--corruptions", nargs="+", default=["gaussian_noise", "fog", "snow"])
     p.add_argument("--severity", type=int, default=3)
     p.add_argument("--steps", type=int, default=None, help="Euler steps (default: the model's)")
+    p.add_argument("--t-theta", type=float, default=None, help="eq. 14 start (default: model's)")
     p.add_argument("--nlm-h", type=float, nargs="+", default=[3.0, 6.0, 10.0, 15.0, 25.0])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--chunk", type=int, default=16)
@@ -120,6 +121,8 @@ def main(argv=None) -> int:
     from flowdec.baselines.classical import NLMDecorruptor
 
     overrides = {} if args.steps is None else {"steps": args.steps}
+    if args.t_theta is not None:
+        overrides["t_theta"] = args.t_theta
     full = FlowDec.from_pretrained(args.model, **overrides)
     c1 = FlowDec.from_pretrained(args.model, temporal_filter=False, **overrides)
     prev, cur, acts = load_pairs(args.data, args.pairs, args.seed)
@@ -161,7 +164,8 @@ def main(argv=None) -> int:
     methods = list(next(iter(table.values())))
     print(
         f"\nPSNR (dB) on {len(cur)} pairs of {args.data}, severity {args.severity}, "
-        f"Euler steps {full.config.steps}, model {args.model} ({time.time() - t0:.0f} s)"
+        f"Euler steps {full.config.steps}, t_theta {full.config.t_theta}, model {args.model} "
+        f"({time.time() - t0:.0f} s)"
     )
     print(f"{'condition':<16}" + "".join(f"{m:>12}" for m in methods))
     for cond, row in table.items():
@@ -189,6 +193,7 @@ def main(argv=None) -> int:
                     "data": args.data,
                     "model": args.model,
                     "steps": full.config.steps,
+                    "t_theta": full.config.t_theta,
                 },
                 indent=2,
             )
