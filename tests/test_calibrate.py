@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from test_filter import C, StubField, tiny_codec, unit_centroids
 
 from flowdec.actions import AtomicAction as A
 from flowdec.codec import frames_to_tensor
@@ -15,7 +16,6 @@ from flowdec.training.calibrate import (
     write_calibration,
 )
 from flowdec.velocity import VelocityNet, VelocityNetConfig
-from tests.test_filter import C, StubField, tiny_codec, unit_centroids
 
 
 def pairs(n: int, seed: int = 0, action=A.FORWARD_25) -> list[FramePair]:

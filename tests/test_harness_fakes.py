@@ -236,24 +236,27 @@ def untrained_flowdec(
     return FlowDec(codec, net, centroids, config)
 
 
+#: LMAgentConfig fields of a tiny LM agent (shared with tests/test_lm_agent.py)
+TINY_LM_AGENT = dict(
+    frame_size=32,
+    vision_channels=(8, 16, 16, 32),
+    current_grid=2,
+    history_grid=1,
+    max_history=4,
+    d_model=32,
+    n_layer=1,
+    n_head=2,
+    max_answer_tokens=10,
+)
+
+
 def save_tiny_lm_agent(folder, seed: int = 0, **changes) -> None:
     """An untrained, tiny LM agent checkpoint (the harness loads it as ``lm-agent``)."""
     import torch
 
     from policies.lm_agent import LMAgentConfig, LMNavModel, build_tokenizer, save_checkpoint
 
-    config = LMAgentConfig(
-        frame_size=32,
-        vision_channels=(8, 16, 16, 32),
-        current_grid=2,
-        history_grid=1,
-        max_history=4,
-        d_model=32,
-        n_layer=1,
-        n_head=2,
-        max_answer_tokens=10,
-        **changes,
-    )
+    config = LMAgentConfig(**(TINY_LM_AGENT | changes))
     torch.manual_seed(seed)
     model = LMNavModel(config, build_tokenizer(["walk forward to the goal number 1"]))
     save_checkpoint(model, folder)

@@ -10,6 +10,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from test_harness_fakes import TINY_LM_AGENT
 
 from flowdec.actions import AtomicAction
 from flowdec.errors import ActionParseError, CheckpointError, ConfigError, FrameError
@@ -26,17 +27,7 @@ from policies.lm_agent.train import evaluate_agent, main, train_step
 from policies.lm_agent.worlds import ToyWorld
 from policies.text_policies import RandomTextPolicy, TextAgent
 
-TINY = LMAgentConfig(
-    frame_size=32,
-    vision_channels=(8, 16, 16, 32),
-    current_grid=2,
-    history_grid=1,
-    max_history=4,
-    d_model=32,
-    n_layer=1,
-    n_head=2,
-    max_answer_tokens=10,
-)
+TINY = LMAgentConfig(**TINY_LM_AGENT)
 INSTR = ["Walk to the red box and stop next to it.", "Walk to the blue box and stop next to it."]
 
 
