@@ -12,6 +12,8 @@ corruption and severity, independent seeds) and the current frame is restored by
   per condition over ``--nlm-h`` on these very frames (an oracle tuning, the strongest NLM);
 - ``codec``: decode(encode(frame)), the codec's own reconstruction (the ceiling of any latent
   decorruptor; on clean frames the target FlowDec must stay within 1 dB of);
+- ``dec-dpm`` (with ``--dpm``): the Dec-DPM-style baseline (``flowdec.baselines.dpm``), frame by
+  frame, 5 DDIM steps, same codec and U-Net size;
 - ``flowdec-c1``: FlowDec with the c1 condition only;
 - ``flowdec``: full FlowDec on a two-frame episode (previous frame first, then the current one
   with its action), so the centroid filter and c3 can act on the current frame.
@@ -115,6 +117,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--chunk", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dpm", default=None, help="Dec-DPM model folder: adds a dec-dpm column")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -125,6 +128,11 @@ def main(argv=None) -> int:
         overrides["t_theta"] = args.t_theta
     full = FlowDec.from_pretrained(args.model, **overrides)
     c1 = FlowDec.from_pretrained(args.model, temporal_filter=False, **overrides)
+    dpm = None
+    if args.dpm:
+        from flowdec.baselines.dpm import load_dec_dpm
+
+        dpm = load_dec_dpm(args.dpm)
     prev, cur, acts = load_pairs(args.data, args.pairs, args.seed)
     mean = mean_frame(args.train_data, cur)
     t0 = time.time()
@@ -153,6 +161,16 @@ def main(argv=None) -> int:
             ),
             cur,
         ).mean()
+        if dpm is not None:
+            row["dec-dpm"] = psnr_batch(
+                np.concatenate(
+                    [
+                        dpm.decorrupt_batch(cc[i : i + args.chunk])
+                        for i in range(0, len(cc), args.chunk)
+                    ]
+                ),
+                cur,
+            ).mean()
         out_c1, _, _, _ = run_flowdec(c1, cp, cc, acts, args.chunk, temporal=False)
         row["flowdec-c1"] = psnr_batch(out_c1, cur).mean()
         out_full, n3, nf, w_stats = run_flowdec(full, cp, cc, acts, args.chunk, temporal=True)
@@ -192,6 +210,7 @@ def main(argv=None) -> int:
                     "pairs": len(cur),
                     "data": args.data,
                     "model": args.model,
+                    "dpm": args.dpm,
                     "steps": full.config.steps,
                     "t_theta": full.config.t_theta,
                 },

@@ -12,6 +12,13 @@ tuned for integer timesteps 0-999: fed directly, t in [0, 1] would only reach th
 the fastest frequency and all embeddings would look alike. We therefore feed ``t * time_scale``
 (``time_scale = 1000`` by default; set it to 1 to reproduce the release, which feeds t directly).
 
+Output parameterisation (``prediction``): with ``"velocity"`` the U-Net's output is the velocity
+itself (the release). With ``"x1_residual"`` it is the residual ``r`` of a data-point estimate
+``x1 = z_cur + r`` and the velocity is ``(x1 - z_t) / max(1 - t, t_clip)``, the straight path's
+velocity towards that estimate. The loss stays eq. 9 on the velocity; only what the network has
+to produce changes: ``r = 0`` reproduces a clean input exactly under Euler, so "leave what is not
+broken" is the easy default rather than something 95% noise has to be steered back to.
+
 Why UNet2DModel and not our own: it is tested, supports the class embedding we need, runs on the
 CPU and CUDA, and its config round-trips. The default ``(32, 64, 96)`` channels with one layer
 per block and attention only at the lowest resolution (8x8) cost ~13 ms per evaluation at batch 1
@@ -30,6 +37,9 @@ from torch import nn
 from flowdec.actions import NUM_IDS
 from flowdec.errors import ConfigError
 
+#: what the U-Net's output means (see the module doc)
+PREDICTIONS: tuple[str, ...] = ("velocity", "x1_residual")
+
 
 @dataclass(frozen=True)
 class VelocityNetConfig:
@@ -45,6 +55,9 @@ class VelocityNetConfig:
         norm_num_groups: GroupNorm groups (must divide every entry of ``block_out_channels``).
         dropout: dropout in the ResNet blocks.
         attention_head_dim: channels per attention head.
+        prediction: ``"velocity"`` (the output is the velocity; also the raw output other
+            uses such as the Dec-DPM baseline read) or ``"x1_residual"`` (see module doc).
+        t_clip: lower bound of ``1 - t`` when an x1 estimate is turned into a velocity.
     """
 
     latent_channels: int = 4
@@ -56,6 +69,8 @@ class VelocityNetConfig:
     norm_num_groups: int = 16
     dropout: float = 0.0
     attention_head_dim: int = 32
+    prediction: str = "velocity"
+    t_clip: float = 0.05
 
     def __post_init__(self) -> None:
         object.__setattr__(
@@ -77,6 +92,10 @@ class VelocityNetConfig:
             raise ConfigError(f"num_action_ids must be >= 1, got {self.num_action_ids}")
         if not self.time_scale > 0:
             raise ConfigError(f"time_scale must be > 0, got {self.time_scale}")
+        if self.prediction not in PREDICTIONS:
+            raise ConfigError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if not 0.0 < self.t_clip <= 1.0:
+            raise ConfigError(f"t_clip must lie in (0, 1], got {self.t_clip}")
 
     @property
     def downsample_factor(self) -> int:
@@ -204,6 +223,10 @@ class VelocityNet(nn.Module):
             raise ConfigError(f"t must be a scalar or have {b} entries, got {t.shape[0]}")
         x = torch.cat([z_t, z_cur.to(z_t.dtype), diff.to(z_t.dtype)], dim=1)
         out = self.unet(x, t * self.config.time_scale, class_labels=action_ids).sample
+        if self.config.prediction == "x1_residual":
+            x1 = z_cur.to(out.dtype) + out
+            one_minus_t = (1.0 - t).clamp_min(self.config.t_clip).to(out.dtype).view(-1, 1, 1, 1)
+            return (x1 - z_t.to(out.dtype)) / one_minus_t
         return out
 
 

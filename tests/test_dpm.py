@@ -106,6 +106,11 @@ def test_mismatched_codec_refused():
         DecDPM(DPMModel(DPMConfig(unet=unet)), codec)
 
 
+def test_residual_unet_refused():
+    with pytest.raises(ConfigError, match="prediction"):
+        DPMConfig(unet=VelocityNetConfig(prediction="x1_residual"))
+
+
 def test_latent_input_is_the_codec_encoding():
     dec = _tiny()
     frames = _frames(2)

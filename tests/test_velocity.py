@@ -91,3 +91,42 @@ def test_config_round_trip_and_validation():
         VelocityNetConfig(block_out_channels=(20, 40), norm_num_groups=16)
     with pytest.raises(ConfigError):
         VelocityNetConfig(time_scale=0)
+
+
+def test_x1_residual_zero_output_reproduces_the_input_under_euler():
+    """With r = 0 the velocity points at z_cur: Euler from any start lands exactly on it."""
+    from flowdec.solver import EulerSolver
+
+    net = tiny(prediction="x1_residual")
+    torch.nn.init.zeros_(net.unet.conv_out.weight)
+    torch.nn.init.zeros_(net.unet.conv_out.bias)
+    z_t, z_cur, _ = inputs()
+    ids = torch.tensor([0, 2])
+    with torch.no_grad():
+        for steps in (1, 5, 20):
+            out = EulerSolver(steps).sample(z_t, lambda x, t: net(x, t, z_cur, None, ids))
+            assert torch.allclose(out, z_cur, atol=1e-5), steps
+
+
+def test_x1_residual_velocity_is_the_straight_line_to_the_estimate():
+    plain = tiny()
+    resid = tiny(prediction="x1_residual", t_clip=0.1)
+    resid.load_state_dict(plain.state_dict())
+    z_t, z_cur, diff = inputs()
+    ids = torch.tensor([1, 3])
+    t = torch.tensor([0.25, 0.95])  # the second is clipped: 1 - t -> 0.1
+    with torch.no_grad():
+        r = plain(z_t, t, z_cur, diff, ids)
+        v = resid(z_t, t, z_cur, diff, ids)
+    expected = (z_cur + r - z_t) / torch.tensor([0.75, 0.1]).view(-1, 1, 1, 1)
+    assert torch.allclose(v, expected, atol=1e-5)
+
+
+def test_prediction_field_validation_and_old_configs():
+    old = VelocityNetConfig().to_dict()
+    del old["prediction"], old["t_clip"]  # a config saved before the field existed
+    assert VelocityNetConfig.from_dict(old).prediction == "velocity"
+    with pytest.raises(ConfigError, match="prediction"):
+        VelocityNetConfig(prediction="epsilon")
+    with pytest.raises(ConfigError, match="t_clip"):
+        VelocityNetConfig(t_clip=0.0)

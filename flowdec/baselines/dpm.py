@@ -68,6 +68,11 @@ class DPMConfig:
             )
         if self.beta_schedule not in ("linear", "scaled_linear", "squaredcos_cap_v2"):
             raise ConfigError(f"unknown beta_schedule {self.beta_schedule!r}")
+        if self.unet.prediction != "velocity":
+            raise ConfigError(
+                "the Dec-DPM U-Net predicts noise from its raw output: its config needs "
+                f'prediction="velocity", got {self.unet.prediction!r}'
+            )
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

@@ -65,7 +65,7 @@ from flowdec.data import FramePair
 from flowdec.errors import CheckpointError, ConfigError
 from flowdec.filter import FlowDec, FlowDecConfig, generate_latents
 from flowdec.path import LinearPath, cfm_loss
-from flowdec.velocity import VelocityNet, VelocityNetConfig, count_parameters
+from flowdec.velocity import PREDICTIONS, VelocityNet, VelocityNetConfig, count_parameters
 
 STATE_DIR = "train_state"
 
@@ -585,7 +585,8 @@ def train(
     step, losses, log, wall_before = 0, [], [], 0.0
     if resume and (out / STATE_DIR / "state.json").is_file():
         meta = _load_state(out, net, ema, opt)
-        if meta.get("net_config") != net_config.to_dict():
+        saved = meta.get("net_config")
+        if saved is None or VelocityNetConfig.from_dict(saved) != net_config:
             raise CheckpointError(f"{out / STATE_DIR}: net config differs from this run's")
         step, losses, log = meta["step"], meta.get("losses", []), meta.get("log", [])
         wall_before = meta.get("wall_s", 0.0)
@@ -747,6 +748,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--layers-per-block", type=int, default=1)
     p.add_argument("--no-attention", action="store_true")
+    p.add_argument(
+        "--prediction",
+        choices=PREDICTIONS,
+        default="velocity",
+        help="what the U-Net outputs: the velocity, or a residual x1 - z_cur (VelocityNetConfig)",
+    )
     p.add_argument("--infer-steps", type=int, default=20, help="Euler steps saved in the config")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -813,6 +820,7 @@ def run(args: argparse.Namespace) -> int:
         block_out_channels=tuple(int(c) for c in args.channels.split(",")),
         layers_per_block=args.layers_per_block,
         attention=not args.no_attention,
+        prediction=args.prediction,
     )
     corruptor = default_corruptor(args.seed)
     # the encoded pool is cached beside the train state, so --resume does not encode again
