@@ -8,7 +8,9 @@ batch 1) at each frame size, on the CPU and on CUDA when present:
 - ``c1 N steps``: a whole FlowDec c1-only frame (encode + N Euler steps + decode);
 - ``full N steps (c3 forced)``: a whole frame with the temporal filter, ``w_theta = 0`` so the c3
   pass runs on every frame after the first (the worst case; the default threshold skips it
-  whenever the c1 output already agrees with the action centroid).
+  whenever the c1 output already agrees with the action centroid);
+- ``dec-dpm (5 DDIM steps)``: a whole frame of the Dec-DPM-style baseline (same codec and U-Net
+  size, frame by frame), the paper's competitor class, timed in the same run.
 
 Timings do not depend on the weights, so without a trained model (``--model`` missing) the
 default architectures are timed with random weights. Parameter counts of the codec and U-Net are
@@ -80,6 +82,22 @@ def bench_device(codec, net, device: str, dtype: str, sizes, steps_list, runs, w
     return rows
 
 
+def dec_dpm_for(codec, net, device: str):
+    """The shipped Dec-DPM when present, else one of the same U-Net size, random weights."""
+    from flowdec.baselines.dpm import (
+        CONFIG_NAME,
+        DEFAULT_DPM_DIR,
+        DecDPM,
+        DPMConfig,
+        DPMModel,
+        load_dec_dpm,
+    )
+
+    if (DEFAULT_DPM_DIR / CONFIG_NAME).is_file():
+        return load_dec_dpm(DEFAULT_DPM_DIR, device=device)
+    return DecDPM(DPMModel(DPMConfig(unet=net.config), seed=0), codec, device=device)
+
+
 def bench_size(codec, net, device: str, dtype: str, size: int, steps_list, runs, warmup) -> list:
     rows = []
     dev = torch.device(device)
@@ -135,6 +153,11 @@ def bench_size(codec, net, device: str, dtype: str, size: int, steps_list, runs,
         if not fd.last_stats.c3_ran:
             raise RuntimeError("c3 did not run although w_theta = 0")
         add(f"full {steps} steps (c3 forced)", ms)
+    if dtype == "float32":
+        dpm = dec_dpm_for(codec, net, device)
+        steps = dpm.model.config.num_inference_steps
+        ms = timed(lambda: dpm.decorrupt_batch(frame[None]), runs, warmup, sync)
+        add(f"dec-dpm ({steps} DDIM steps)", ms)
     return rows
 
 

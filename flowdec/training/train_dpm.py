@@ -175,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
         f"{model.config.num_inference_steps} steps), FlowDec's U-Net "
         f"({card['num_parameters']:,} parameters) on the codec in `codec/`.\n\n"
         f"Trained with `{card['command']}` on {len(frames)} frames ({sources}), {args.steps} "
-        f"steps of batch {args.batch_size}, {wall / 60:.1f} min on {device}.\n"
+        f"steps of batch {args.batch_size}, {wall / 60:.1f} min on {device} "
+        f"({card['hardware']['cpu']}, {card['hardware']['torch_threads']} torch threads).\n"
     )
     print(json.dumps({"out": str(out), "final_loss": running, "wall_s": round(wall, 1)}))
     return 0
