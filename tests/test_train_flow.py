@@ -1,5 +1,7 @@
 """train-flow: the loss falls, held-out noisy latents get closer to clean, resume is exact."""
 
+import json
+
 import numpy as np
 import torch
 
@@ -120,6 +122,13 @@ def test_resume_continues_exactly(tmp_path):
     b = FlowDec.from_pretrained(tmp_path / "part").net.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (tmp_path / "part" / "train_state" / "optimizer.safetensors").is_file()
+    # the model card records both invocations: how the resumed model grew
+    card = json.loads((tmp_path / "part" / "training.json").read_text())
+    assert [r["steps"] for r in card["runs"]] == [[0, 2], [2, 4]]
+    assert [r["total_steps"] for r in card["runs"]] == [2, 4]
+    assert "steps 0-2" in (tmp_path / "part" / "README.md").read_text()
+    full_card = json.loads((tmp_path / "full" / "training.json").read_text())
+    assert [r["steps"] for r in full_card["runs"]] == [[0, 4]]
 
 
 class Recorder(torch.nn.Module):

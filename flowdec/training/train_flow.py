@@ -528,6 +528,14 @@ def model_card_text(card: dict) -> str:
             f"- held-out latent MSE to clean: corrupted input {val.get('val_mse_input', 0):.4f}, "
             f"c1 decorruption ({val.get('val_steps')} steps) {val.get('val_mse_c1', 0):.4f}"
         )
+    runs = card.get("runs", [])
+    if len(runs) > 1:  # a resumed run: say how the model grew
+        lines += ["", "Runs (one per invocation, resumed from the previous one's state):"]
+        lines += [
+            f"- steps {r['steps'][0]}-{r['steps'][1]} (schedule of {r['total_steps']}): "
+            f"`{r['command']}`, {r['wall_s']:.0f} s on {r['hardware']}"
+            for r in runs
+        ]
     lines += ["", f"git commit {card.get('git', '')}; written {card['written']}", ""]
     return "\n".join(lines)
 
@@ -583,6 +591,7 @@ def train(
     centroids = centroids_from_latents(data)  # algorithm 1: centroids from all clean pairs
 
     step, losses, log, wall_before = 0, [], [], 0.0
+    earlier_runs: list[dict] = []  # one entry per invocation: a resumed model says how it grew
     if resume and (out / STATE_DIR / "state.json").is_file():
         meta = _load_state(out, net, ema, opt)
         saved = meta.get("net_config")
@@ -590,10 +599,24 @@ def train(
             raise CheckpointError(f"{out / STATE_DIR}: net config differs from this run's")
         step, losses, log = meta["step"], meta.get("losses", []), meta.get("log", [])
         wall_before = meta.get("wall_s", 0.0)
+        earlier_runs = meta.get("runs", [])
     elif resume:
         print(f"no state in {out / STATE_DIR}; starting fresh", file=sys.stderr)
 
     t_start = time.perf_counter()
+    first_step = step
+
+    def runs_so_far() -> list[dict]:
+        this = {
+            "command": command,
+            "steps": [first_step, step],
+            "total_steps": total,
+            "wall_s": round(time.perf_counter() - t_start, 1),
+            "hardware": _hardware(device),
+            "git": _git_commit(),
+        }
+        return [*earlier_runs, this]
+
     action_counts = {a.name: int((data.action_ids == a.embedding_id).sum()) for a in AtomicAction}
     action_counts = {k: v for k, v in action_counts.items() if v}
 
@@ -625,6 +648,7 @@ def train(
             "git": _git_commit(),
             "written": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
             "init": str(init) if init else None,
+            "runs": runs_so_far(),
         }
 
     def checkpoint(val_metrics: dict) -> None:
@@ -633,6 +657,7 @@ def train(
             "losses": losses[-2000:],
             "log": log,
             "wall_s": wall_before + time.perf_counter() - t_start,
+            "runs": runs_so_far(),
         }
         _save_state(out, net, ema, opt, step, info)
         export_model(out, codec, net, centroids, ema, card(val_metrics), infer_steps)
