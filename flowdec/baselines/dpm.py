@@ -3,9 +3,18 @@
 The paper's main competitor class (Decorruptor-DPM): the same latent space (FlowDec's codec) and
 the same U-Net (:class:`flowdec.velocity.VelocityNet`, whose ``[z_t, z_cur, diff]`` input takes the
 noisy latent and the corrupted latent, with ``diff`` zero and the action id 0 -- no temporal
-context), trained as an epsilon-prediction diffusion model with diffusers' ``DDPMScheduler`` on the
-same synthetic corruptions as FlowDec, and sampled with ``DDIMScheduler`` (eta 0) in 5 steps from
-seeded Gaussian noise.
+context), trained as a diffusion model with diffusers' ``DDPMScheduler`` on the same synthetic
+corruptions as FlowDec, and sampled with ``DDIMScheduler`` (eta 0) in 5 steps from seeded Gaussian
+noise.
+
+The network predicts ``v`` (``prediction_type="v_prediction"``, Salimans & Ho 2022) by default,
+not epsilon. Measured on a model trained 4,000 steps with epsilon prediction: its one-step clean
+estimate from a truly noised latent was fine (31 dB at k = 199, 26 dB at k = 799), yet 5-step DDIM
+from noise gave 9 dB, and 16 dB at best when the first step was moved down to k = 900. The cosine
+schedule's last steps have ``alpha_bar`` near 0 (2e-9 at k = 999), where an epsilon model's clean
+estimate ``(z - sqrt(1 - a) eps) / sqrt(a)`` multiplies its error by ``1 / sqrt(a)``; with few
+steps nothing corrects it. A v model's estimate at pure noise is its conditional mean of the clean
+latent, which is what a restoration model needs there.
 
 Checkpoint folder: ``dpm_config.json`` (a :class:`DPMConfig`), ``unet.safetensors`` and the codec in
 ``codec/``; nothing is unpickled.
@@ -50,6 +59,7 @@ class DPMConfig:
         beta_schedule: diffusers beta schedule name.
         num_inference_steps: DDIM steps at inference (5, as the paper's comparison).
         seed: seed of the initial noise of every frame.
+        prediction_type: ``"v_prediction"`` (default; see the module doc) or ``"epsilon"``.
     """
 
     unet: VelocityNetConfig = field(default_factory=VelocityNetConfig)
@@ -57,6 +67,7 @@ class DPMConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     num_inference_steps: int = 5
     seed: int = 0
+    prediction_type: str = "v_prediction"
 
     def __post_init__(self) -> None:
         if self.num_train_timesteps < 2:
@@ -68,6 +79,10 @@ class DPMConfig:
             )
         if self.beta_schedule not in ("linear", "scaled_linear", "squaredcos_cap_v2"):
             raise ConfigError(f"unknown beta_schedule {self.beta_schedule!r}")
+        if self.prediction_type not in ("v_prediction", "epsilon"):
+            raise ConfigError(
+                f'prediction_type must be "v_prediction" or "epsilon", got {self.prediction_type!r}'
+            )
         if self.unet.prediction != "velocity":
             raise ConfigError(
                 "the Dec-DPM U-Net predicts noise from its raw output: its config needs "
@@ -92,7 +107,7 @@ class DPMConfig:
 
 
 class DPMModel(nn.Module):
-    """Epsilon prediction eps_theta(z_k, k, z_cor) with FlowDec's U-Net; latents (B, C, h, w)."""
+    """v (or epsilon) prediction from (z_k, k, z_cor) with FlowDec's U-Net; latents (B, C, h, w)."""
 
     def __init__(self, config: DPMConfig | None = None, seed: int | None = 0) -> None:
         super().__init__()
@@ -102,7 +117,7 @@ class DPMModel(nn.Module):
     def forward(
         self, z_k: torch.Tensor, timesteps: torch.Tensor, z_cor: torch.Tensor
     ) -> torch.Tensor:
-        """Predicted noise (B, C, h, w) at integer diffusion ``timesteps`` (B,) or scalar."""
+        """Predicted v or noise (B, C, h, w) at integer diffusion ``timesteps`` (B,) or scalar."""
         b = z_k.shape[0]
         t = torch.as_tensor(timesteps, device=z_k.device).float().reshape(-1).expand(b)
         # VelocityNet multiplies t by time_scale: feed k / time_scale so the embedding sees k
@@ -117,7 +132,7 @@ class DPMModel(nn.Module):
         return DDPMScheduler(
             num_train_timesteps=c.num_train_timesteps,
             beta_schedule=c.beta_schedule,
-            prediction_type="epsilon",
+            prediction_type=c.prediction_type,
             clip_sample=False,
         )
 
@@ -128,7 +143,7 @@ class DPMModel(nn.Module):
         s = DDIMScheduler(
             num_train_timesteps=c.num_train_timesteps,
             beta_schedule=c.beta_schedule,
-            prediction_type="epsilon",
+            prediction_type=c.prediction_type,
             clip_sample=False,
             set_alpha_to_one=True,
             timestep_spacing="trailing",  # the first step starts at the last (pure noise) step
@@ -139,13 +154,18 @@ class DPMModel(nn.Module):
     def loss(
         self, z_clean: torch.Tensor, z_cor: torch.Tensor, generator: torch.Generator, scheduler=None
     ) -> torch.Tensor:
-        """Epsilon-MSE of the DDPM objective on a batch of clean / corrupted latents."""
+        """MSE of the DDPM objective (v or epsilon target) on clean / corrupted latent batches."""
         scheduler = scheduler or self.train_scheduler()
         b = z_clean.shape[0]
         noise = torch.randn(z_clean.shape, generator=generator).to(z_clean)
         k = torch.randint(0, self.config.num_train_timesteps, (b,), generator=generator)
-        z_k = scheduler.add_noise(z_clean, noise, k.to(z_clean.device))
-        return torch.mean((self(z_k, k.to(z_clean.device), z_cor) - noise) ** 2)
+        k = k.to(z_clean.device)
+        z_k = scheduler.add_noise(z_clean, noise, k)
+        if self.config.prediction_type == "v_prediction":
+            target = scheduler.get_velocity(z_clean, noise, k)
+        else:
+            target = noise
+        return torch.mean((self(z_k, k, z_cor) - target) ** 2)
 
     @torch.no_grad()
     def sample(self, z_cor: torch.Tensor, seed: int | None = None) -> torch.Tensor:
@@ -162,8 +182,8 @@ class DPMModel(nn.Module):
         sched = self.sample_scheduler()
         z = z * sched.init_noise_sigma
         for k in sched.timesteps:
-            eps = self(z, k.to(z.device), z_cor)
-            z = sched.step(eps, k, z, eta=0.0).prev_sample
+            pred = self(z, k.to(z.device), z_cor)
+            z = sched.step(pred, k, z, eta=0.0).prev_sample
         return z
 
 

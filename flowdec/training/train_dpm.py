@@ -52,6 +52,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--grad-clip", type=float, default=1.0)
     p.add_argument("--inference-steps", type=int, default=5)
+    p.add_argument(
+        "--prediction-type",
+        choices=("v_prediction", "epsilon"),
+        default="v_prediction",
+        help="what the U-Net predicts (v by default: see flowdec.baselines.dpm)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--device", default=None)
@@ -101,7 +107,12 @@ def run(args: argparse.Namespace) -> int:
             if args.unet_config
             else VelocityNetConfig(latent_channels=codec.latent_channels)
         )
-        config = DPMConfig(unet=unet, num_inference_steps=args.inference_steps, seed=args.seed)
+        config = DPMConfig(
+            unet=unet,
+            num_inference_steps=args.inference_steps,
+            seed=args.seed,
+            prediction_type=args.prediction_type,
+        )
         model = DPMModel(config, seed=args.seed)
         dec = DecDPM(model, codec, device=device)
     codec.eval().requires_grad_(False)
@@ -171,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     (out / "training.json").write_text(json.dumps(card, indent=2) + "\n")
     (out / "README.md").write_text(
         "# Dec-DPM-style baseline\n\n"
-        f"Conditional latent diffusion (epsilon prediction, DDPM training, DDIM "
+        f"Conditional latent diffusion ({model.config.prediction_type}, DDPM training, DDIM "
         f"{model.config.num_inference_steps} steps), FlowDec's U-Net "
         f"({card['num_parameters']:,} parameters) on the codec in `codec/`.\n\n"
         f"Trained with `{card['command']}` on {len(frames)} frames ({sources}), {args.steps} "
