@@ -554,7 +554,10 @@ class FlowDec(Decorruptor):
 
         folder = Path(folder) if folder is not None else DEFAULT_MODEL_DIR
         if not folder.is_dir():
-            raise CheckpointError(f"FlowDec model folder {folder} does not exist")
+            raise CheckpointError(
+                f"FlowDec model folder {folder} does not exist; train one with "
+                "`flowdec train-flow --data data/pairs-train --out DIR`"
+            )
         meta = read_versioned_json(folder / CONFIG_FILE, FORMAT_VERSION, MODEL_FORMAT, "model")
         try:
             saved = FlowDecConfig.from_dict(meta["flowdec"])

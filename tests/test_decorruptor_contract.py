@@ -1,14 +1,12 @@
 """One contract over every registered decorruptor: shape and dtype kept, two instances built alike
-give the same episode, temporal context accepted. A built-in without shipped weights must say how
-to train it."""
+give the same episode, temporal context accepted. A learned built-in pointed at a missing folder
+says how to train one."""
 
 import numpy as np
 import pytest
 
 from flowdec import AtomicAction, CheckpointError
 from flowdec.decorruptor import DECORRUPTORS
-
-UNSHIPPED = {"dec-dpm"}  # no weights in the repository yet
 
 
 def _episode(decorruptor, frames):
@@ -17,7 +15,7 @@ def _episode(decorruptor, frames):
     return [decorruptor.decorrupt(f, a) for f, a in zip(frames, actions, strict=True)]
 
 
-@pytest.mark.parametrize("name", sorted(set(DECORRUPTORS.names()) - UNSHIPPED))
+@pytest.mark.parametrize("name", sorted(DECORRUPTORS.names()))
 def test_registered_decorruptor_contract(name):
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for _ in range(3)]
@@ -29,7 +27,7 @@ def test_registered_decorruptor_contract(name):
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("name", sorted(UNSHIPPED))
-def test_unshipped_builtin_explains_how_to_train(name):
+@pytest.mark.parametrize("name", ["dec-dpm", "flowdec", "flowdec-c1"])
+def test_learned_builtin_without_weights_explains_how_to_train(name, tmp_path):
     with pytest.raises(CheckpointError, match="train"):
-        DECORRUPTORS.get(name)()
+        DECORRUPTORS.get(name)(path=tmp_path / "missing")
