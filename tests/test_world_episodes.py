@@ -151,3 +151,27 @@ def test_splits_are_shipped_and_unseen_houses_are_never_trained_on():
         episodes_for_split("test")
     with pytest.raises(ConfigError):
         episodes_for_split("val_unseen", 10**6)
+
+
+def test_near_difficulty_splits_hold_their_calibration():
+    from evaluation.harness.config import SPLITS as HARNESS_SPLITS
+    from evaluation.world.splits import DIFFICULTIES, parse_split, split_names
+
+    assert tuple(split_names()) == HARNESS_SPLITS  # the harness accepts exactly these
+    spec, difficulty = parse_split("val_unseen-near")
+    assert difficulty == "near" and spec == SPLITS["val_unseen"]
+    assert parse_split("train-near")[0].per_scene == 40
+    cfg = DIFFICULTIES["near"]
+    lo, hi = cfg.geodesic_range
+    near = episodes_for_split("val_unseen-near")
+    assert len(near) == 200 and near != episodes_for_split("val_unseen")
+    crossed = [e.info["rooms_crossed"] for e in near]
+    assert set(crossed) <= {0, 1} and 0 in crossed  # same-room starts occur
+    assert all(lo <= e.info["geodesic_distance"] <= hi for e in near)
+    assert all(e.goals[0]["radius"] == 3.0 < lo for e in near)  # stopping at once fails
+    house = near[0].scene_id
+    shipped = [e for e in near if e.scene_id == house]
+    assert shipped == generate_episodes(house, 10, 3, "val_unseen-near", cfg)
+    for bad in ("val_unseen-far", "val_unseen-vlnce", "near"):
+        with pytest.raises(ConfigError, match="unknown split"):
+            episodes_for_split(bad)

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from evaluation.harness.config import CLEAN, DESTRUCTIVE_SIX, EvalConfig, smoke_config
+from evaluation.harness.config import CLEAN, DESTRUCTIVE_SIX, SPLITS, EvalConfig, smoke_config
 from flowdec.errors import ConfigError, FlowDecError
 
 DEFAULT_OUT = "runs/eval"
@@ -83,7 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="comma list, 'destructive' or 'all' (default: clean + the paper's six)",
     )
     parser.add_argument("--severities", help="comma list of 1-5 (default 3)")
-    parser.add_argument("--split", choices=("train", "val_seen", "val_unseen"))
+    parser.add_argument("--split", choices=SPLITS)
     parser.add_argument(
         "--episodes", type=int, help=f"episodes per corrupted arm ({d.num_episodes})"
     )

@@ -25,7 +25,17 @@ DESTRUCTIVE_SIX: tuple[str, ...] = (
     "jpeg_compression",
     "contrast",
 )
-SPLITS: tuple[str, ...] = ("train", "val_seen", "val_unseen")
+#: The embedded world's split names (``evaluation.world.split_names()``; not imported here so
+#: that reading a config never loads the world): R2R-CE-like difficulty, and the calibrated
+#: "-near" curriculum.
+SPLITS: tuple[str, ...] = (
+    "train",
+    "val_seen",
+    "val_unseen",
+    "train-near",
+    "val_seen-near",
+    "val_unseen-near",
+)
 
 
 @dataclass(frozen=True)

@@ -24,14 +24,17 @@ from evaluation.world.navgrid import NavGrid
 from evaluation.world.oracle import OracleFollower
 from evaluation.world.scenes import HouseConfig, Scene, generate_scene, scene_id_for_seed
 from evaluation.world.splits import (
+    DIFFICULTIES,
     SPLITS,
     EpisodeConfig,
     episodes_for_split,
     generate_episodes,
+    split_names,
     split_scene_ids,
 )
 
 __all__ = [
+    "DIFFICULTIES",
     "SPLITS",
     "Episode",
     "EpisodeConfig",
@@ -41,6 +44,7 @@ __all__ = [
     "Scene",
     "VLNEnv",
     "episodes_for_split",
+    "split_names",
     "generate_episodes",
     "generate_scene",
     "heading_from_quaternion",

@@ -17,6 +17,7 @@ from the same texture and object library. Files of all three ship in
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import math
 import os
@@ -48,6 +49,11 @@ class EpisodeConfig:
     rooms_crossed: tuple[int, int] = (1, 3)
     reference_spacing: float = 0.25
     tries: int = 40
+
+    @property
+    def same_room_starts(self) -> bool:
+        """Starts may lie in the goal's own room (only when ``rooms_crossed`` allows 0)."""
+        return self.rooms_crossed[0] == 0
 
     def __post_init__(self) -> None:
         lo, hi = self.geodesic_range
@@ -81,10 +87,40 @@ SPLITS: dict[str, SplitSpec] = {
 }
 
 
+#: Named episode difficulties. ``"vlnce"`` (the default) is R2R-CE-like; ``"near"`` is the
+#: calibrated curriculum on which the CPU-trained LM agent is trained and measured: 4-8 m from
+#: the goal (beyond the 3 m radius, so stopping at the start fails), in the goal's room or one
+#: room off. A split name with a suffix selects one: ``"val_unseen-near"``.
+DIFFICULTIES: dict[str, EpisodeConfig] = {
+    "vlnce": EpisodeConfig(),
+    "near": EpisodeConfig(geodesic_range=(4.0, 8.0), rooms_crossed=(0, 1)),
+}
+
+
+#: Episodes per house where a difficulty differs from the split's default: the near curriculum's
+#: train split holds 40 per house (8,000), enough oracle data for hundreds of thousands of frames.
+PER_SCENE: dict[tuple[str, str], int] = {("train", "near"): 40}
+
+
+def split_names() -> list[str]:
+    """Every split name :func:`episodes_for_split` accepts ("val_unseen", "val_unseen-near"...)."""
+    return [s if d == "vlnce" else f"{s}-{d}" for d in DIFFICULTIES for s in sorted(SPLITS)]
+
+
+def parse_split(split: str) -> tuple[SplitSpec, str]:
+    """``"val_unseen"`` -> (its houses, "vlnce"); ``"val_unseen-near"`` -> (..., "near")."""
+    base, _, difficulty = split.partition("-")
+    difficulty = difficulty or "vlnce"
+    if base not in SPLITS or difficulty not in DIFFICULTIES or split.endswith("-vlnce"):
+        raise ConfigError(f"unknown split {split!r}; known: {split_names()}")
+    spec = SPLITS[base]
+    if (base, difficulty) in PER_SCENE:
+        spec = dataclasses.replace(spec, per_scene=PER_SCENE[base, difficulty])
+    return spec, difficulty
+
+
 def check_split(split: str) -> SplitSpec:
-    if split not in SPLITS:
-        raise ConfigError(f"unknown split {split!r}; known: {sorted(SPLITS)}")
-    return SPLITS[split]
+    return parse_split(split)[0]
 
 
 @functools.lru_cache(maxsize=64)
@@ -134,7 +170,9 @@ def generate_episodes(
                 fields[oi] = (goal, grid.distance_field(goal))
             goal, field = fields[oi]
             d = field.values.ravel()[flat]
-            ok = (d >= lo) & (d <= hi) & (cell_room != obj.room)
+            ok = (d >= lo) & (d <= hi)
+            if not config.same_room_starts:
+                ok &= cell_room != obj.room
             ok &= np.array([not scene.rooms[r].is_corridor for r in cell_room])
             candidates = np.flatnonzero(ok)
             if not len(candidates):
@@ -188,7 +226,8 @@ def generate_split(
 ) -> list[Episode]:
     """All episodes of a split, ordered round-robin over its houses (the first N episodes cover
     min(N, houses) houses)."""
-    spec = check_split(split)
+    spec, difficulty = parse_split(split)
+    config = config or DIFFICULTIES[difficulty]
     seeds = list(spec.scene_seeds)[:num_scenes]
     per_scene = []
     for seed in tqdm(seeds, desc=f"episodes {split}", disable=not progress):
@@ -213,7 +252,8 @@ def _split_cached(split: str) -> tuple[Episode, ...]:
 
 
 def episodes_for_split(split: str, num_episodes: int | None = None) -> list[Episode]:
-    """The episodes of ``split`` ("train", "val_seen", "val_unseen"), deterministic; the first
+    """The episodes of ``split`` ("train", "val_seen", "val_unseen", optionally with a
+    :data:`DIFFICULTIES` suffix such as "val_unseen-near"), deterministic; the first
     ``num_episodes`` of them (spread over the houses) when given."""
     check_split(split)
     episodes = list(_split_cached(split))
@@ -233,7 +273,7 @@ def split_scene_ids(split: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="generate the world's episode files")
-    parser.add_argument("--splits", nargs="+", default=sorted(SPLITS))
+    parser.add_argument("--splits", nargs="+", default=split_names())
     parser.add_argument("--out", default=DATA_DIR)
     args = parser.parse_args(argv)
     for split in args.splits:

@@ -22,6 +22,9 @@ from policies.lm_agent.vision import frames_to_tensor
 def save_shard(path: str | Path, records: list[EpisodeRecord]) -> None:
     """Write ``records`` to one npz shard."""
     lengths = np.array([len(r.frames) for r in records], np.int64)
+    extra = {}
+    if records and all(r.views is not None for r in records):
+        extra["views"] = np.concatenate([r.views for r in records])
     np.savez(
         path,
         frames=np.concatenate([r.frames for r in records]),
@@ -31,6 +34,7 @@ def save_shard(path: str | Path, records: list[EpisodeRecord]) -> None:
         instructions=np.array([r.instruction for r in records]),
         success=np.array([r.success for r in records]),
         driver=np.array([r.driver for r in records]),
+        **extra,
     )
 
 
@@ -41,6 +45,7 @@ def load_shard(path: str | Path) -> list[EpisodeRecord]:
             ends = np.cumsum(z["lengths"])
             starts = ends - z["lengths"]
             frames, ids, rep = z["frames"], z["label_ids"], z["label_repeat"]
+            views = z["views"] if "views" in z.files else None
             return [
                 EpisodeRecord(
                     frames=frames[a:b],
@@ -49,6 +54,7 @@ def load_shard(path: str | Path) -> list[EpisodeRecord]:
                     instruction=str(z["instructions"][i]),
                     success=bool(z["success"][i]),
                     driver=str(z["driver"][i]),
+                    views=None if views is None else views[a:b],
                 )
                 for i, (a, b) in enumerate(zip(starts, ends, strict=True))
             ]
@@ -61,9 +67,24 @@ class ImitationDataset:
 
     def __init__(self, records: list[EpisodeRecord] | None = None):
         self.records: list[EpisodeRecord] = list(records or [])
+        #: per record, (T, C, g, g) float16 features of a frozen encoder (see cache_features)
+        self.features: list[np.ndarray] = []
 
     def add(self, records: list[EpisodeRecord]) -> None:
         self.records.extend(r for r in records if len(r.frames))
+
+    @torch.no_grad()
+    def cache_features(self, model: LMNavModel, chunk: int = 512) -> None:
+        """Encode every frame not yet cached with ``model``'s (frozen) encoder, pooled to the
+        current-frame grid; :meth:`batch` then hands out these instead of frames."""
+        grid = model.config.current_grid
+        for rec in self.records[len(self.features) :]:
+            out = []
+            for i in range(0, len(rec.frames), chunk):
+                x = frames_to_tensor(rec.frames[i : i + chunk]).to(model.device)
+                f = torch.nn.functional.adaptive_avg_pool2d(model.encoder.features(x), grid)
+                out.append(f.cpu().numpy().astype(np.float16))
+            self.features.append(np.concatenate(out))
 
     @property
     def num_frames(self) -> int:
@@ -83,8 +104,11 @@ class ImitationDataset:
         (DAgger) records get that share of the draws in total (when there are any).
 
         Returns:
-            frames (F, 3, S, S) float in [-1, 1] on the model's device, and the steps indexing it.
+            frames (F, 3, S, S) float in [-1, 1] on the model's device (or, once
+            :meth:`cache_features` ran, their cached features (F, C, g, g)), and the steps
+            indexing it.
         """
+        cached = len(self.features) == len(self.records) and bool(self.features)
         cfg = model.config
         eos = special_id(model.tokenizer, EOS)
         index = {c: i for i, c in enumerate(all_commands(cfg.turn_unit, cfg.max_repeat))}
@@ -107,7 +131,7 @@ class ImitationDataset:
                 for i in select_history(int(t), cfg.max_history) + [int(t)]:
                     needed.setdefault(i, offset + len(needed))
             order = sorted(needed, key=needed.get)
-            rows.append(rec.frames[order])
+            rows.append(self.features[e][order] if cached else rec.frames[order])
             offset += len(order)
             for t in ts:
                 hist = select_history(int(t), cfg.max_history)
@@ -123,5 +147,7 @@ class ImitationDataset:
                         command=index.get(cmd, -1),
                     )
                 )
+        if cached:
+            return torch.from_numpy(np.concatenate(rows).astype(np.float32)).to(model.device), steps
         frames = frames_to_tensor(np.concatenate(rows)).to(model.device)
         return frames, steps

@@ -150,7 +150,11 @@ class LMNavModel(nn.Module):
         Returns:
             scalar loss tensor.
         """
-        feats = self._train_features(frames, steps)
+        return self.loss_from_features(self._train_features(frames, steps), steps)
+
+    def loss_from_features(self, feats: torch.Tensor, steps: Sequence[StepInput]) -> torch.Tensor:
+        """:meth:`loss` from frame features (F, C, h, w): the encoder's maps or, with a frozen
+        encoder, cached maps pooled to ``current_grid`` (token pooling gives the same tokens)."""
         aux = self._aux_loss(feats, steps)
         seqs, labels = [], []
         for s in steps:

@@ -6,6 +6,16 @@ oracle's next command from that pose, its run of identical steps merged up to ``
 When the agent drives (DAgger), a *shadow* env follows the agent's actions and runs the oracle a
 few steps ahead; it is replayed from the episode start only when the agent leaves the oracle's
 path, so labelling costs little while the agent agrees with the oracle.
+
+``stop_within_m`` moves the teacher's STOP out from the oracle's 0.5 m: STOP is the label of every
+frame whose geodesic distance to the goal is at most that (inside the success radius, the goal
+near and large in view), while the oracle still drives on to its own stop, so the data hold
+frames all over that zone. A single STOP label at one exact distance would be a boundary the
+learner cannot see (0.25 m from the last FORWARD label) and is never reached when overshot.
+
+Where the world can say which landmarks a frame shows (the benchmark world), every frame also
+gets its ``views`` labels (:func:`policies.lm_agent.views.frame_views`), the targets of the frame
+encoder's pre-training.
 """
 
 from __future__ import annotations
@@ -16,6 +26,7 @@ import numpy as np
 
 from flowdec.actions import AtomicAction
 from policies.lm_agent.text import Command, merge_steps
+from policies.lm_agent.views import frame_views
 from policies.lm_agent.vision import prepare_frame
 
 
@@ -30,6 +41,8 @@ class EpisodeRecord:
         instruction: the instruction text.
         success: whether the driver stopped within the goal radius.
         driver: "oracle" or "agent".
+        views: (T, len(OBJECT_NAMES)) int8 view class of every landmark in each frame
+            (:mod:`policies.lm_agent.views`), or None where the world cannot tell.
     """
 
     frames: np.ndarray
@@ -38,6 +51,7 @@ class EpisodeRecord:
     instruction: str
     success: bool
     driver: str
+    views: np.ndarray | None = None
 
     def label(self, t: int) -> Command:
         return Command(
@@ -52,24 +66,51 @@ def _success(env, goal_radius: float | None) -> bool:
     return bool(env.geodesic_distance() <= radius)
 
 
+def _teacher_stops(env, stop_within_m: float | None) -> bool:
+    return stop_within_m is not None and env.geodesic_distance() <= stop_within_m
+
+
+def _stop_inside(cmds: list[Command], inside: list[bool]) -> list[Command]:
+    return [Command(AtomicAction.STOP) if z else c for c, z in zip(cmds, inside, strict=True)]
+
+
 def oracle_rollout(
-    env, oracle, episode, frame_size: int, max_repeat: int = 3, goal_radius: float | None = None
+    env,
+    oracle,
+    episode,
+    frame_size: int,
+    max_repeat: int = 3,
+    goal_radius: float | None = None,
+    stop_within_m: float | None = None,
 ) -> EpisodeRecord:
-    """The oracle drives one episode step by step; labels merge its own future actions."""
+    """The oracle drives one episode step by step; labels merge its own future actions (STOP
+    inside ``stop_within_m``)."""
     obs = env.reset(episode)
     frames = [prepare_frame(obs["rgb"], frame_size)]
+    views = [frame_views(env, obs)]
+    inside = [_teacher_stops(env, stop_within_m)]
     actions: list[AtomicAction] = []
     while not env.episode_over:
         a = oracle.action()
         actions.append(a)
         obs = env.step(a)
         frames.append(prepare_frame(obs["rgb"], frame_size))
-    frames = frames[: len(actions)]  # the frame after the last action has no label
-    cmds = [merge_steps(actions[t : t + max_repeat], max_repeat) for t in range(len(actions))]
-    return _record(frames, cmds, obs["instruction"]["text"], _success(env, goal_radius), "oracle")
+        views.append(frame_views(env, obs))
+        inside.append(_teacher_stops(env, stop_within_m))
+    n = len(actions)  # the frame after the last action has no label
+    cmds = [merge_steps(actions[t : t + max_repeat], max_repeat) for t in range(n)]
+    cmds = _stop_inside(cmds, inside[:n])
+    return _record(
+        frames[:n],
+        cmds,
+        obs["instruction"]["text"],
+        _success(env, goal_radius),
+        "oracle",
+        views[:n],
+    )
 
 
-def _record(frames, cmds, text, success, driver) -> EpisodeRecord:
+def _record(frames, cmds, text, success, driver, views) -> EpisodeRecord:
     return EpisodeRecord(
         frames=np.stack(frames),
         label_ids=np.array([c.action.embedding_id for c in cmds], np.int64),
@@ -77,6 +118,7 @@ def _record(frames, cmds, text, success, driver) -> EpisodeRecord:
         instruction=text,
         success=success,
         driver=driver,
+        views=None if any(v is None for v in views) or not views else np.stack(views),
     )
 
 
@@ -153,22 +195,27 @@ def agent_rollout(
     frame_size: int,
     max_steps: int | None = None,
     goal_radius: float | None = None,
+    stop_within_m: float | None = None,
 ) -> EpisodeRecord:
     """The agent drives (its own queue of steps); the oracle labels every frame via the shadow."""
     obs = env.reset(episode)
     agent.reset()
     labeler.start(episode)
     history: list[AtomicAction] = []
-    frames, cmds = [], []
+    frames, cmds, views = [], [], []
     turn_unit = agent.config.turn_unit
     while not env.episode_over and (max_steps is None or len(history) < max_steps):
         frames.append(prepare_frame(obs["rgb"], frame_size))
-        cmds.append(labeler.command(history))
+        views.append(frame_views(env, obs))
+        if _teacher_stops(env, stop_within_m):
+            cmds.append(Command(AtomicAction.STOP))
+        else:
+            cmds.append(labeler.command(history))
         a = AtomicAction.from_habitat_id(agent.act(obs)["action"], turn_unit)
         history.append(a)
         obs = env.step(a)
     text = episode_text(episode)
-    return _record(frames, cmds, text, _success(env, goal_radius), "agent")
+    return _record(frames, cmds, text, _success(env, goal_radius), "agent", views)
 
 
 def episode_text(episode) -> str:

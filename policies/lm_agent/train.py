@@ -34,6 +34,7 @@ from policies.lm_agent.checkpoint import load_checkpoint, save_checkpoint
 from policies.lm_agent.config import LMAgentConfig
 from policies.lm_agent.dataset import ImitationDataset, load_shard, save_shard
 from policies.lm_agent.model import LMNavModel
+from policies.lm_agent.pretrain import load_vision
 from policies.lm_agent.rollout import ShadowLabeler, agent_rollout, oracle_rollout
 from policies.lm_agent.tokenizer import build_tokenizer
 from policies.lm_agent.worlds import WORLDS, World, get_world
@@ -43,6 +44,11 @@ def path_length(episode) -> float:
     """Length in metres of an episode's reference path (0 if it has none)."""
     ref = np.asarray(getattr(episode, "reference_path", ()) or (), float)
     return float(np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()) if len(ref) > 1 else 0.0
+
+
+def split_name(split: str, difficulty: str) -> str:
+    """``("train", "near")`` -> "train-near"; the default difficulty keeps the plain name."""
+    return split if difficulty == "vlnce" else f"{split}-{difficulty}"
 
 
 def select_episodes(world: World, split: str, n: int | None, max_path_m: float | None) -> list:
@@ -90,13 +96,63 @@ def train_step(
     agent_fraction: float | None = None,
 ) -> float:
     """One optimiser step on a batch drawn with ``rng``; returns the loss."""
-    frames, steps = dataset.batch(model, rng, batch_episodes, per_episode, agent_fraction)
-    loss = model.loss(frames, steps)
+    cached = bool(dataset.features) and len(dataset.features) == len(dataset.records)
+    x, steps = dataset.batch(model, rng, batch_episodes, per_episode, agent_fraction)
+    loss = model.loss_from_features(x, steps) if cached else model.loss(x, steps)
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], 1.0)
     opt.step()
     return float(loss.detach())
+
+
+def _oracle_chunk(job: tuple) -> list:
+    world_name, turn_unit, max_steps, eps, frame_size, max_repeat, stop_within_m = job
+    torch.set_num_threads(1)
+    world = get_world(world_name, turn_unit, max_steps)
+    env = world.make_env(frame_size)
+    oracle = world.make_oracle(env)
+    try:
+        return [
+            oracle_rollout(env, oracle, ep, frame_size, max_repeat, stop_within_m=stop_within_m)
+            for ep in eps
+        ]
+    finally:
+        env.close()
+
+
+def collect_oracle(
+    world: World,
+    episodes: list,
+    frame_size: int,
+    max_repeat: int,
+    stop_within_m: float | None = None,
+    workers: int = 1,
+) -> list:
+    """Oracle-driven records of ``episodes`` (in order), over ``workers`` spawned processes."""
+    chunk = 25
+    jobs = [
+        (world.name, world.turn_unit, world.max_steps, episodes[i : i + chunk], frame_size)
+        + (max_repeat, stop_within_m)
+        for i in range(0, len(episodes), chunk)
+    ]
+    bar = tqdm(total=len(episodes), desc="round 0: oracle drives")
+    out: list = []
+    if workers <= 1:
+        for job in jobs:
+            out.extend(_oracle_chunk(job))
+            bar.update(len(job[3]))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = mp.get_context("spawn")  # fresh OpenGL contexts, no forked GL state
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            for job, recs in zip(jobs, pool.map(_oracle_chunk, jobs), strict=True):
+                out.extend(recs)
+                bar.update(len(job[3]))
+    bar.close()
+    return out
 
 
 def _seed_of(*parts: int) -> int:
@@ -154,7 +210,8 @@ class Trainer:
 
     def setup(self) -> None:
         a = self.args
-        self.train_eps = select_episodes(self.world, "train", a.episodes_pool, a.max_path_m)
+        train_split = split_name("train", a.difficulty)
+        self.train_eps = select_episodes(self.world, train_split, a.episodes_pool, a.max_path_m)
         if not self.train_eps:
             raise ConfigError("no train episodes after the difficulty filter")
         if self.args.resume and self.state_path.is_file():
@@ -173,6 +230,7 @@ class Trainer:
                 self.state["args"] = vars(a)
             else:
                 self.model = load_checkpoint(self.out / "latest", self.device).train()
+            self._prepare_vision(fresh)
             self.dataset = ImitationDataset()
             for r in range(self.state["round"] + (self.state["phase"] == "train")):
                 self.dataset.add(load_shard(self.out / "data" / f"round-{r:02d}.npz"))
@@ -190,8 +248,10 @@ class Trainer:
             torch.manual_seed(a.seed)
             self.model = LMNavModel(self._config(), tok).to(self.device).train()
         self.dataset = ImitationDataset()
+        self.state = {}
+        self._prepare_vision(True)
         self.opt = self._optimizer()
-        self.state = {
+        self.state |= {
             "round": 0,
             "phase": "collect",
             "step": 0,
@@ -206,7 +266,20 @@ class Trainer:
         }
 
     def _optimizer(self) -> torch.optim.Optimizer:
-        return torch.optim.AdamW(self.model.parameters(), lr=self.args.lr, weight_decay=0.01)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        return torch.optim.AdamW(params, lr=self.args.lr, weight_decay=0.01)
+
+    def _prepare_vision(self, fresh: bool) -> None:
+        """Load the pre-trained encoder (fresh models only) and freeze it if asked."""
+        a = self.args
+        if a.vision_init and fresh:
+            info = load_vision(self.model.encoder, a.vision_init)
+            self.state["vision_init"] = {"path": str(a.vision_init)} | {
+                k: info.get(k) for k in ("command", "train_frames", "steps", "val", "wall_s")
+            }
+        if a.freeze_vision:
+            self.model.encoder.net.requires_grad_(False)
+            self.state["frozen_vision"] = True
 
     def _save_state(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -233,6 +306,8 @@ class Trainer:
                 "train_path_m_mean",
                 "resumed",
                 "commands",
+                "vision_init",
+                "frozen_vision",
             )
         } | {"frames": self.dataset.num_frames, "episodes": len(self.dataset.records)}
 
@@ -250,12 +325,10 @@ class Trainer:
             n = min(a.episodes, len(self.train_eps))
             eps = [self.train_eps[i] for i in rng.permutation(len(self.train_eps))[:n]]
             eps.sort(key=lambda e: getattr(e, "scene_id", ""))  # one house build per scene
-            oracle = self.world.make_oracle(env)
-            recs = [
-                oracle_rollout(env, oracle, ep, fs, a.max_repeat)
-                for ep in tqdm(eps, desc="round 0: oracle drives")
-            ]
-            stats = {"driver": "oracle"}
+            recs = collect_oracle(
+                self.world, eps, fs, a.max_repeat, a.stop_within_m, a.collect_workers
+            )
+            stats = {"driver": "oracle", "workers": a.collect_workers}
         else:
             eps = [self.train_eps[i] for i in rng.choice(len(self.train_eps), a.dagger_episodes)]
             eps.sort(key=lambda e: getattr(e, "scene_id", ""))
@@ -264,7 +337,9 @@ class Trainer:
             agent = LMNavAgent(self.model.eval(), on_parse_error="forward", seed=a.seed + r)
             cap = a.dagger_max_steps
             recs = [
-                agent_rollout(env, agent, labeler, ep, fs, max_steps=cap)
+                agent_rollout(
+                    env, agent, labeler, ep, fs, max_steps=cap, stop_within_m=a.stop_within_m
+                )
                 for ep in tqdm(eps, desc=f"round {r}: agent drives")
             ]
             self.model.train()
@@ -294,6 +369,10 @@ class Trainer:
         a = self.args
         total = a.steps if r == 0 else a.dagger_steps
         start = self.state["step"]
+        if a.freeze_vision:
+            t0 = time.time()
+            self.dataset.cache_features(self.model)
+            self._add_wall("encode", time.time() - t0)
         bar = tqdm(range(start, total), desc=f"round {r}: train", initial=start, total=total)
         t0 = time.time()
         losses: list[float] = []
@@ -357,7 +436,9 @@ class Trainer:
                 break
         if a.eval_episodes:
             t0 = time.time()
-            eps = select_episodes(self.world, "val_unseen", a.eval_episodes, None)
+            eps = select_episodes(
+                self.world, split_name("val_unseen", a.difficulty), a.eval_episodes, None
+            )
             agent = LMNavAgent(self.model.eval(), seed=a.seed)
             self.state["val_unseen_sr"] = evaluate_agent(
                 agent, self.world, eps, self.model.config.frame_size
@@ -396,6 +477,21 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--episodes", type=int, default=300, help="oracle-driven episodes (round 0)")
     g.add_argument("--episodes-pool", type=int, default=None, help="train episodes to draw from")
     g.add_argument(
+        "--difficulty",
+        choices=("vlnce", "near"),
+        default="vlnce",
+        help="episode difficulty (evaluation.world.DIFFICULTIES): train on train[-near], "
+        "evaluate on val_unseen[-near]",
+    )
+    g.add_argument(
+        "--stop-within-m",
+        type=float,
+        default=None,
+        help="teacher labels STOP wherever the geodesic distance to the goal is at most this "
+        "(default: the oracle's own 0.5 m stop)",
+    )
+    g.add_argument("--collect-workers", type=int, default=1, help="processes for round 0")
+    g.add_argument(
         "--max-path-m",
         type=float,
         default=None,
@@ -426,6 +522,16 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--batch-episodes", type=int, default=8)
     o.add_argument("--per-episode", type=int, default=4)
     o.add_argument("--save-every", type=int, default=200)
+    v = p.add_argument_group("frame encoder")
+    v.add_argument(
+        "--vision-init", default=None, help="pre-trained encoder (python -m ...pretrain --out)"
+    )
+    v.add_argument(
+        "--freeze-vision",
+        action="store_true",
+        help="keep the encoder's convolutions fixed; frames are encoded once and cached, "
+        "which makes a training step ~10x cheaper",
+    )
     m = p.add_argument_group("model (LMAgentConfig)")
     d = LMAgentConfig()
     m.add_argument("--frame-size", type=int, default=d.frame_size)
