@@ -45,8 +45,9 @@ def square_records(n_episodes: int, frames_per: int, seed: int = 0) -> list[Epis
             x0 = 2 if side == 0 else 22
             frames[t, 12:20, x0 : x0 + 8] = (220, 30, 30)
             views[t, 0] = view_class(True, -30.0 if side == 0 else 30.0, 1.0)
-        ids = np.zeros(frames_per, np.int64)
-        recs.append(EpisodeRecord(frames, ids, ids + 1, "go", True, "oracle", views))
+        ids = np.full(frames_per, AtomicAction.FORWARD_25.embedding_id, np.int64)
+        reps = np.ones(frames_per, np.int64)
+        recs.append(EpisodeRecord(frames, ids, reps, "go", True, "oracle", views))
     return recs
 
 
@@ -159,3 +160,38 @@ def test_training_with_a_frozen_pretrained_encoder_keeps_its_weights(tmp_path, c
     assert info["frozen_vision"] is True and info["vision_init"]["path"] == str(vision)
     assert train_main(["--out", str(tmp_path / "bad"), "--frame-size", "40"] + common) == 2
     assert "frame_size" in capsys.readouterr().err
+
+
+def test_goal_index_finds_the_last_named_landmark():
+    from policies.lm_agent.views import goal_index, object_names
+
+    text = "Leave the room, turn left at the red box and stop in front of the blue ball."
+    assert object_names()[goal_index(text)] == "blue ball"
+    assert object_names()[goal_index("Walk to the small tree.")] == "small tree"
+    assert goal_index("Walk to the window.") is None
+
+
+def test_goal_head_gets_the_goal_landmarks_view_and_survives_save_load(tmp_path):
+    from policies.lm_agent.checkpoint import load_checkpoint, save_checkpoint
+    from policies.lm_agent.views import object_names
+
+    red = object_names().index("red box")
+    recs = square_records(6, 5)
+    for r in recs:  # 27 landmark columns; the square is the red box the instruction names
+        v = np.zeros((len(r.frames), len(object_names())), np.int8)
+        v[:, red] = r.views[:, 0]
+        r.views, r.instruction = v, "walk to the red box"
+    torch.manual_seed(0)
+    cfg = LMAgentConfig(**(TINY_LM_AGENT | {"goal_loss_weight": 1.0}))
+    model = LMNavModel(cfg, build_tokenizer([r.instruction for r in recs])).train()
+    ds = ImitationDataset(recs)
+    x, steps = ds.batch(model, np.random.default_rng(0), episodes=3, per_episode=2)
+    assert {s.goal_view for s in steps} <= {1, 3}  # left or right, near: the square's classes
+    loss = model.loss(x, steps)
+    loss.backward()
+    assert model.goal_head.weight.grad.abs().sum() > 0
+    no_goal = LMNavModel(TINY, model.tokenizer)
+    assert no_goal.goal_head is None  # weight 0: no head, old checkpoints load unchanged
+    save_checkpoint(model, tmp_path / "ck")
+    back = load_checkpoint(tmp_path / "ck")
+    assert torch.equal(back.goal_head.weight, model.goal_head.weight)

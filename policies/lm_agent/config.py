@@ -40,6 +40,10 @@ class LMAgentConfig:
             only through current frames, a third of the encoder's training cost).
         stop_loss_weight: training weight of answers whose label is "stop" (about 2% of the
             oracle's frames; without extra weight a small model never learns to stop).
+        goal_loss_weight: weight of the training-only goal head (0: no head): from the LM's
+            hidden state at [SEP], the view class of the instruction's goal landmark in the
+            current frame (:mod:`policies.lm_agent.views`, privileged labels). It makes the LM
+            find the landmark the instruction names among the visual tokens.
     """
 
     frame_size: int = 64
@@ -59,6 +63,7 @@ class LMAgentConfig:
     aux_loss_weight: float = 0.5
     history_grad: bool = False
     stop_loss_weight: float = 1.0
+    goal_loss_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.frame_size < 16 or self.frame_size % 8:
@@ -87,6 +92,8 @@ class LMAgentConfig:
             raise ConfigError(f"stop_loss_weight must be > 0, got {self.stop_loss_weight}")
         if self.aux_loss_weight < 0:
             raise ConfigError(f"aux_loss_weight must be >= 0, got {self.aux_loss_weight}")
+        if self.goal_loss_weight < 0:
+            raise ConfigError(f"goal_loss_weight must be >= 0, got {self.goal_loss_weight}")
         if not 1 <= self.max_repeat <= 3:
             raise ConfigError(f"max_repeat must be 1..3, got {self.max_repeat}")
 

@@ -16,6 +16,7 @@ from policies.lm_agent.model import LMNavModel, StepInput, select_history
 from policies.lm_agent.rollout import EpisodeRecord
 from policies.lm_agent.text import Command, all_commands
 from policies.lm_agent.tokenizer import EOS, encode, special_id
+from policies.lm_agent.views import goal_index
 from policies.lm_agent.vision import frames_to_tensor
 
 
@@ -122,9 +123,11 @@ class ImitationDataset:
         rows: list[np.ndarray] = []
         steps: list[StepInput] = []
         offset = 0
+        want_goal = model.goal_head is not None
         for e in picks:
             rec = self.records[e]
             instr = model.instruction_ids(rec.instruction)
+            goal = goal_index(rec.instruction) if want_goal and rec.views is not None else None
             ts = rng.choice(len(rec.frames), size=min(per_episode, len(rec.frames)), replace=False)
             needed: dict[int, int] = {}
             for t in ts:
@@ -145,6 +148,7 @@ class ImitationDataset:
                         instruction=instr,
                         answer=answer,
                         command=index.get(cmd, -1),
+                        goal_view=-1 if goal is None else int(rec.views[int(t), goal]),
                     )
                 )
         if cached:

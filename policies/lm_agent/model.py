@@ -21,6 +21,7 @@ from flowdec.errors import ConfigError
 from policies.lm_agent.config import LMAgentConfig
 from policies.lm_agent.text import all_commands
 from policies.lm_agent.tokenizer import EOS, SEP, encode, special_id
+from policies.lm_agent.views import NUM_VIEW_CLASSES
 from policies.lm_agent.vision import FrameEncoder
 
 #: transformers 5 renamed ``past_key_values`` to ``cache``; support both.
@@ -58,6 +59,8 @@ class StepInput:
         answer: answer token ids ending with [EOS] (training only; empty at inference).
         command: index of the answer in :func:`all_commands` (training only; -1 = none), the
             target of the auxiliary current-frame head.
+        goal_view: view class of the instruction's goal landmark in the current frame
+            (training only; -1 = unknown), the target of the goal head.
     """
 
     history: tuple[int, ...]
@@ -66,6 +69,7 @@ class StepInput:
     instruction: tuple[int, ...]
     answer: tuple[int, ...] = ()
     command: int = -1
+    goal_view: int = -1
 
 
 class AnswerGrammar:
@@ -114,6 +118,10 @@ class LMNavModel(nn.Module):
         # grounds the frame encoder fast, before the LM has learnt to attend to visual tokens
         n_cmd = len(all_commands(config.turn_unit, config.max_repeat))
         self.aux_head = nn.Linear(config.current_grid**2 * config.d_model, n_cmd)
+        # goal head (training only): where the instruction's goal landmark is in the current frame
+        self.goal_head = (
+            nn.Linear(config.d_model, NUM_VIEW_CLASSES) if config.goal_loss_weight > 0 else None
+        )
 
     @property
     def device(self) -> torch.device:
@@ -173,7 +181,14 @@ class LMNavModel(nn.Module):
             mask[i, : len(x)] = 1
             lab[i, : len(y)] = torch.as_tensor(y, device=self.device)
         pos = torch.arange(length, device=self.device).expand(len(seqs), -1)
-        logits = self.lm(inputs_embeds=emb, attention_mask=mask, position_ids=pos).logits
+        want_hidden = self.goal_head is not None
+        out = self.lm(
+            inputs_embeds=emb,
+            attention_mask=mask,
+            position_ids=pos,
+            output_hidden_states=want_hidden,
+        )
+        logits = out.logits
         ce = nn.functional.cross_entropy(
             logits[:, :-1].transpose(1, 2), lab[:, 1:], ignore_index=-100, reduction="none"
         )  # (B, L-1)
@@ -182,7 +197,25 @@ class LMNavModel(nn.Module):
             device=self.device,
         )[:, None] * (lab[:, 1:] != -100)
         lm_loss = (ce * w).sum() / w.sum()
-        return lm_loss if aux is None else lm_loss + self.config.aux_loss_weight * aux
+        if aux is not None:
+            lm_loss = lm_loss + self.config.aux_loss_weight * aux
+        if want_hidden:
+            sep = [len(x) - len(s.answer) - 1 for x, s in zip(seqs, steps, strict=True)]
+            goal = self._goal_loss(out.hidden_states[-1], sep, steps)
+            if goal is not None:
+                lm_loss = lm_loss + self.config.goal_loss_weight * goal
+        return lm_loss
+
+    def _goal_loss(
+        self, hidden: torch.Tensor, sep: list[int], steps: Sequence[StepInput]
+    ) -> torch.Tensor | None:
+        """Cross-entropy of the goal head at each step's [SEP] (steps with a goal_view)."""
+        rows = [i for i, s in enumerate(steps) if s.goal_view >= 0]
+        if not rows:
+            return None
+        h = hidden[rows, [sep[i] for i in rows]]  # (R, d)
+        target = torch.as_tensor([steps[i].goal_view for i in rows], device=hidden.device)
+        return nn.functional.cross_entropy(self.goal_head(h), target)
 
     def _train_features(self, frames: torch.Tensor, steps: Sequence[StepInput]) -> torch.Tensor:
         """Features of every frame; with ``history_grad`` False, frames that are only ever

@@ -206,6 +206,7 @@ class Trainer:
             turn_unit=a.turn_unit,
             max_repeat=a.max_repeat,
             dropout=a.dropout,
+            goal_loss_weight=a.goal_loss_weight,
         )
 
     def setup(self) -> None:
@@ -230,12 +231,17 @@ class Trainer:
                 self.state["args"] = vars(a)
             else:
                 self.model = load_checkpoint(self.out / "latest", self.device).train()
+            upgraded = not fresh and self._upgrade_goal_head()
             self._prepare_vision(fresh)
             self.dataset = ImitationDataset()
             for r in range(self.state["round"] + (self.state["phase"] == "train")):
                 self.dataset.add(load_shard(self.out / "data" / f"round-{r:02d}.npz"))
             self.opt = self._optimizer()
-            if not fresh and (self.out / "latest" / "optimizer.safetensors").is_file():
+            if (
+                not fresh
+                and not upgraded
+                and (self.out / "latest" / "optimizer.safetensors").is_file()
+            ):
                 _load_optimizer(self.opt, self.out / "latest")
             self.state["resumed"] = self.state.get("resumed", 0) + 1
             self.state.setdefault("commands", []).append(self.command)
@@ -268,6 +274,23 @@ class Trainer:
     def _optimizer(self) -> torch.optim.Optimizer:
         params = [p for p in self.model.parameters() if p.requires_grad]
         return torch.optim.AdamW(params, lr=self.args.lr, weight_decay=0.01)
+
+    def _upgrade_goal_head(self) -> bool:
+        """On resume, a changed ``--goal-loss-weight`` rebuilds the model with (or without) the
+        goal head, every other weight kept; True if it did (the optimizer then starts afresh)."""
+        old = self.model
+        weight = self.args.goal_loss_weight
+        if old.config.goal_loss_weight == weight:
+            return False
+        new = LMNavModel(replace(old.config, goal_loss_weight=weight), old.tokenizer)
+        missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+        if any(not k.startswith("goal_head.") for k in list(missing) + list(unexpected)):
+            raise CheckpointError(f"cannot carry weights over: {missing} {unexpected}")
+        self.model = new.to(self.device).train()
+        self.state.setdefault("upgrades", []).append(
+            {"round": self.state["round"], "step": self.state["step"], "goal_loss_weight": weight}
+        )
+        return True
 
     def _prepare_vision(self, fresh: bool) -> None:
         """Load the pre-trained encoder (fresh models only) and freeze it if asked."""
@@ -308,6 +331,7 @@ class Trainer:
                 "commands",
                 "vision_init",
                 "frozen_vision",
+                "upgrades",
             )
         } | {"frames": self.dataset.num_frames, "episodes": len(self.dataset.records)}
 
@@ -542,6 +566,12 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--turn-unit", type=int, default=d.turn_unit)
     m.add_argument("--max-repeat", type=int, default=d.max_repeat)
     m.add_argument("--dropout", type=float, default=d.dropout)
+    m.add_argument(
+        "--goal-loss-weight",
+        type=float,
+        default=d.goal_loss_weight,
+        help="weight of the goal head (privileged view labels; on --resume, adds the head)",
+    )
     return p
 
 

@@ -32,6 +32,18 @@ def view_class(visible: bool, bearing_deg: float, distance_m: float) -> int:
     return 1 + 3 * d + b
 
 
+def goal_index(instruction: str) -> int | None:
+    """Index in :func:`object_names` of the instruction's goal: the landmark named last (the
+    world's instructions end with it, "... stop next to the blue ball"); None if none is named."""
+    text = instruction.lower()
+    best, where = None, -1
+    for i, name in enumerate(object_names()):
+        k = text.rfind(name)
+        if k > where or (k == where and k >= 0 and len(name) > len(object_names()[best])):
+            best, where = i, k
+    return best if where >= 0 else None
+
+
 def frame_views(env, obs: dict) -> np.ndarray | None:
     """(len(object_names()),) int8 view classes of one frame, or None when ``env`` cannot tell
     (no house geometry or no depth, e.g. the toy world)."""
