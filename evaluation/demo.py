@@ -1,6 +1,8 @@
 """``flowdec demo``: the README's main command, a short wrapped-vs-unwrapped evaluation.
 
-On the embedded default world (MiniWorld houses, val_unseen split): a handful of episodes, a few
+On the embedded default world (MiniWorld houses, the val_unseen-near split: unseen houses at the
+calibrated difficulty the shipped LM agent is trained for, see ``evaluation/world/README.md``):
+a handful of episodes, a few
 corruptions at severity 3 plus clean, the unwrapped agent against FlowDec (and non-local means),
 on 2 CPU cores in a few minutes; then the table and where the report is.
 
@@ -38,6 +40,8 @@ DEMO_DECORRUPTORS: tuple[str, ...] = ("flowdec", "nlm")
 DEMO_DECORRUPTOR_KWARGS: dict[str, dict] = {"flowdec": {"steps": 5}}
 #: Agents the demo tries, best first.
 DEMO_AGENTS: tuple[str, ...] = ("lm-agent", "oracle-text", "random-text")
+#: Unseen houses at the difficulty the shipped LM agent was trained on (4-8 m, 0-1 rooms).
+DEMO_SPLIT = "val_unseen-near"
 #: The world the demo runs in (the embedded default).
 DEMO_ENV = "evaluation.world:VLNEnv"
 DEMO_EPISODE_SOURCE = "evaluation.world:episodes_for_split"
@@ -125,7 +129,7 @@ def demo_config(args: argparse.Namespace) -> tuple[EvalConfig, list[str]]:
         decorruptors=(UNWRAPPED,),
         corruptions=corruptions,
         severities=(3,),
-        split="val_unseen",
+        split=DEMO_SPLIT,
         num_episodes=args.episodes,
         clean_num_episodes=args.episodes,
         frame_size=args.frame_size,
@@ -176,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
         episodes_n = config.num_episodes
         say(
             f"agent {config.agent!r}; arms: {', '.join(config.decorruptors)}; corruptions: "
-            f"{', '.join(config.corruptions)} (severity 3); {episodes_n} val_unseen episodes, "
+            f"{', '.join(config.corruptions)} (severity 3); {episodes_n} {config.split} episodes, "
             f"{config.frame_size} px, step cap {config.max_steps}; {args.workers} worker(s)."
         )
         ctx = RunContext(config)

@@ -78,4 +78,4 @@ def test_demo_on_the_real_world_smoke(tmp_path, capsys):
     assert run_demo(argv) == 0
     out = capsys.readouterr().out
     assert "| nlm | SR |" in out and "Full report:" in out
-    assert "val_unseen" in out
+    assert "val_unseen-near episodes" in out
