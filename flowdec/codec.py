@@ -154,7 +154,10 @@ def frames_to_tensor(frames: np.ndarray) -> torch.Tensor:
         frames = frames[None]
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[1] == 0 or frames.shape[2] == 0:
         raise FrameError(f"frames must have shape (B, H, W, 3) or (H, W, 3), got {frames.shape}")
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
+    arr = np.ascontiguousarray(frames)
+    if not arr.flags.writeable:  # torch.from_numpy warns on read-only arrays (e.g. env frames)
+        arr = arr.copy()
+    x = torch.from_numpy(arr).permute(0, 3, 1, 2).float()
     return x / 127.5 - 1.0
 
 

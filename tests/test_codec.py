@@ -246,3 +246,16 @@ def test_frame_sources(tmp_path):
     assert a.shape == (6, 32, 32, 3) and a.dtype == np.uint8 and a.std() > 1
     assert np.array_equal(a, b)  # seeded
     assert not set(sources.HELDOUT_TEXTURES) - set(sources.texture_names())
+
+
+def test_frames_to_tensor_takes_read_only_frames_without_a_warning():
+    import warnings
+
+    from flowdec.codec import frames_to_tensor
+
+    frame = np.full((8, 8, 3), 255, np.uint8)
+    frame.flags.writeable = False  # env frames and memory-mapped data are often read-only
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        x = frames_to_tensor(frame)
+    assert x.shape == (1, 3, 8, 8) and float(x.max()) == 1.0
