@@ -74,6 +74,11 @@ class ImitationDataset:
     def add(self, records: list[EpisodeRecord]) -> None:
         self.records.extend(r for r in records if len(r.frames))
 
+    @property
+    def is_cached(self) -> bool:
+        """True when every record has cached features (batches then carry features)."""
+        return bool(self.features) and len(self.features) == len(self.records)
+
     @torch.no_grad()
     def cache_features(self, model: LMNavModel, chunk: int = 512) -> None:
         """Encode every frame not yet cached with ``model``'s (frozen) encoder, pooled to the
@@ -109,7 +114,7 @@ class ImitationDataset:
             :meth:`cache_features` ran, their cached features (F, C, g, g)), and the steps
             indexing it.
         """
-        cached = len(self.features) == len(self.records) and bool(self.features)
+        cached = self.is_cached
         cfg = model.config
         eos = special_id(model.tokenizer, EOS)
         index = {c: i for i, c in enumerate(all_commands(cfg.turn_unit, cfg.max_repeat))}

@@ -96,9 +96,8 @@ def train_step(
     agent_fraction: float | None = None,
 ) -> float:
     """One optimiser step on a batch drawn with ``rng``; returns the loss."""
-    cached = bool(dataset.features) and len(dataset.features) == len(dataset.records)
     x, steps = dataset.batch(model, rng, batch_episodes, per_episode, agent_fraction)
-    loss = model.loss_from_features(x, steps) if cached else model.loss(x, steps)
+    loss = model.loss_from_features(x, steps) if dataset.is_cached else model.loss(x, steps)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], 1.0)
@@ -344,7 +343,6 @@ class Trainer:
         t0 = time.time()
         rng = np.random.default_rng([a.seed, r, 1])
         fs = self.model.config.frame_size
-        env = self.world.make_env(fs)
         if r == 0:
             n = min(a.episodes, len(self.train_eps))
             eps = [self.train_eps[i] for i in rng.permutation(len(self.train_eps))[:n]]
@@ -356,6 +354,7 @@ class Trainer:
         else:
             eps = [self.train_eps[i] for i in rng.choice(len(self.train_eps), a.dagger_episodes)]
             eps.sort(key=lambda e: getattr(e, "scene_id", ""))
+            env = self.world.make_env(fs)
             shadow = self.world.make_env(a.shadow_frame_size)
             labeler = ShadowLabeler(shadow, self.world.make_oracle(shadow), a.max_repeat)
             agent = LMNavAgent(self.model.eval(), on_parse_error="forward", seed=a.seed + r)
@@ -374,7 +373,7 @@ class Trainer:
                 "parse_failures": agent.stats["parse_failures"],
             }
             shadow.close()
-        env.close()
+            env.close()
         save_shard(self.out / "data" / f"round-{r:02d}.npz", recs)
         self.dataset.add(recs)
         stats |= {
