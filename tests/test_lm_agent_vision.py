@@ -14,10 +14,10 @@ from flowdec.actions import AtomicAction
 from flowdec.errors import CheckpointError, ConfigError
 from policies.lm_agent import LMAgentConfig, LMNavModel, build_tokenizer
 from policies.lm_agent.dataset import ImitationDataset, load_shard, save_shard
-from policies.lm_agent.pretrain import load_vision, main, mirror_views
+from policies.lm_agent.pretrain import load_vision, main
 from policies.lm_agent.rollout import EpisodeRecord, oracle_rollout
 from policies.lm_agent.toy_env import ToyEnv, ToyOracle, toy_episodes
-from policies.lm_agent.views import NUM_VIEW_CLASSES, view_class
+from policies.lm_agent.views import NUM_VIEW_CLASSES, mirror_views, view_class
 from policies.lm_agent.vision import FrameEncoder
 
 TINY = LMAgentConfig(**TINY_LM_AGENT)

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from flowdec.errors import CheckpointError, ConfigError
 from policies.lm_agent.config import LMAgentConfig
 from policies.lm_agent.dataset import load_shard
-from policies.lm_agent.views import NUM_VIEW_CLASSES, object_names
+from policies.lm_agent.views import NUM_VIEW_CLASSES, mirror_views, object_names
 from policies.lm_agent.vision import FrameEncoder, frames_to_tensor
 
 VISION_WEIGHTS = "vision.safetensors"
@@ -51,14 +51,6 @@ class ViewProbe(nn.Module):
 
     def forward(self, pooled: torch.Tensor) -> torch.Tensor:
         return self.linear(pooled.flatten(1)).view(-1, self.num_objects, NUM_VIEW_CLASSES)
-
-
-def mirror_views(views: np.ndarray) -> np.ndarray:
-    """View classes of the left-right mirrored frame: the bearing bin left <-> right."""
-    v = views.astype(np.int64)
-    seen = v > 0
-    b, d = (v - 1) % 3, (v - 1) // 3
-    return np.where(seen, 1 + 3 * d + (2 - b), 0).astype(views.dtype)
 
 
 def view_batch(

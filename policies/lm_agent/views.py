@@ -32,16 +32,20 @@ def view_class(visible: bool, bearing_deg: float, distance_m: float) -> int:
     return 1 + 3 * d + b
 
 
+def mirror_views(views: np.ndarray) -> np.ndarray:
+    """View classes of the left-right mirrored frame: the bearing bin left <-> right."""
+    v = views.astype(np.int64)
+    b, d = (v - 1) % 3, (v - 1) // 3
+    return np.where(v > 0, 1 + 3 * d + (2 - b), 0).astype(views.dtype)
+
+
 def goal_index(instruction: str) -> int | None:
     """Index in :func:`object_names` of the instruction's goal: the landmark named last (the
     world's instructions end with it, "... stop next to the blue ball"); None if none is named."""
     text = instruction.lower()
-    best, where = None, -1
-    for i, name in enumerate(object_names()):
-        k = text.rfind(name)
-        if k > where or (k == where and k >= 0 and len(name) > len(object_names()[best])):
-            best, where = i, k
-    return best if where >= 0 else None
+    where = [text.rfind(name) for name in object_names()]
+    best = int(np.argmax(where))
+    return best if where[best] >= 0 else None
 
 
 def frame_views(env, obs: dict) -> np.ndarray | None:
@@ -53,7 +57,6 @@ def frame_views(env, obs: dict) -> np.ndarray | None:
 
     names = object_names()
     out = np.zeros(len(names), np.int8)
-    index = {n: i for i, n in enumerate(names)}
     for name, v in scene_views(env, obs).items():
-        out[index[name]] = view_class(v.visible, v.bearing_deg, v.distance_m)
+        out[names.index(name)] = view_class(v.visible, v.bearing_deg, v.distance_m)
     return out
