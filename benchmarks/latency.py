@@ -12,6 +12,11 @@ batch 1) at each frame size, on the CPU and on CUDA when present:
 - ``dec-dpm (5 DDIM steps)``: a whole frame of the Dec-DPM-style baseline (same codec and U-Net
   size, frame by frame), the paper's competitor class, timed in the same run.
 
+On the CPU in float32 every stage is timed twice, back to back: with the codec and U-Net run as
+frozen TorchScript graphs (``graphs = frozen``, FlowDec's and Dec-DPM's default, see
+``flowdec/frozen.py``) and in eager PyTorch (``graphs = eager``); the frozen/eager ratio is
+printed per stage. ``--graphs frozen`` or ``--graphs eager`` times one of them only.
+
 Timings do not depend on the weights, so without a trained model (``--model`` missing) the
 default architectures are timed with random weights. Parameter counts of the codec and U-Net are
 printed too. Example::
@@ -75,14 +80,22 @@ def synthetic_centroids(shape: tuple[int, ...]) -> ActionCentroids:
     return c
 
 
-def bench_device(codec, net, device: str, dtype: str, sizes, steps_list, runs, warmup) -> list:
+def bench_device(
+    codec, net, device: str, dtype: str, sizes, steps_list, runs, warmup, graphs: str
+) -> list:
+    from flowdec.frozen import freezable
+
+    modes = {"both": [True, False], "frozen": [True], "eager": [False]}[graphs]
+    if not freezable(device, getattr(torch, dtype)):
+        modes = [False]  # frozen graphs are a CPU float32 path only
     rows: list[dict] = []
     for size in sizes:
-        rows += bench_size(codec, net, device, dtype, size, steps_list, runs, warmup)
+        for frozen in modes:
+            rows += bench_size(codec, net, device, dtype, size, steps_list, runs, warmup, frozen)
     return rows
 
 
-def dec_dpm_for(codec, net, device: str):
+def dec_dpm_for(codec, net, device: str, frozen: bool):
     """The shipped Dec-DPM when present, else one of the same U-Net size, random weights."""
     from flowdec.baselines.dpm import (
         CONFIG_NAME,
@@ -94,11 +107,15 @@ def dec_dpm_for(codec, net, device: str):
     )
 
     if (DEFAULT_DPM_DIR / CONFIG_NAME).is_file():
-        return load_dec_dpm(DEFAULT_DPM_DIR, device=device)
-    return DecDPM(DPMModel(DPMConfig(unet=net.config), seed=0), codec, device=device)
+        return load_dec_dpm(DEFAULT_DPM_DIR, device=device, frozen_graphs=frozen)
+    model = DPMModel(DPMConfig(unet=net.config), seed=0)
+    return DecDPM(model, codec, device=device, frozen_graphs=frozen)
 
 
-def bench_size(codec, net, device: str, dtype: str, size: int, steps_list, runs, warmup) -> list:
+def bench_size(
+    codec, net, device: str, dtype: str, size: int, steps_list, runs, warmup, frozen: bool
+) -> list:
+    """Rows of ms/frame for every stage at one frame size, frozen graphs on or off."""
     rows = []
     dev = torch.device(device)
 
@@ -108,7 +125,8 @@ def bench_size(codec, net, device: str, dtype: str, size: int, steps_list, runs,
 
     frame = np.random.default_rng(0).integers(0, 256, (size, size, 3), dtype=np.uint8)
     shape = codec.latent_shape((size, size))
-    c1 = FlowDec(codec, net, None, FlowDecConfig(device=device, dtype=dtype, temporal_filter=False))
+    base = {"device": device, "dtype": dtype, "frozen_graphs": frozen}
+    c1 = FlowDec(codec, net, None, FlowDecConfig(**base, temporal_filter=False))
     z = c1.encode(frame[None])
 
     def add(name, ms):
@@ -118,6 +136,7 @@ def bench_size(codec, net, device: str, dtype: str, size: int, steps_list, runs,
                 "dtype": dtype,
                 "size": size,
                 "stage": name,
+                "graphs": "frozen" if frozen else "eager",
                 "ms": round(ms, 2),
                 "runs": runs,
             }
@@ -128,13 +147,13 @@ def bench_size(codec, net, device: str, dtype: str, size: int, steps_list, runs,
     ids = torch.ones(1, dtype=torch.long, device=dev)
     t = torch.full((1,), 0.5, device=dev)
     with torch.no_grad():
-        add("unet eval", timed(lambda: c1.net(z, t, z, z, ids), runs, warmup, sync))
+        add("unet eval", timed(lambda: c1.velocity(z, t, z, z, ids), runs, warmup, sync))
     for steps in steps_list:
         fd = FlowDec(
             codec,
             net,
             None,
-            FlowDecConfig(device=device, dtype=dtype, temporal_filter=False, steps=steps),
+            FlowDecConfig(**base, temporal_filter=False, steps=steps),
         )
         add(f"c1 {steps} steps", timed(lambda fd=fd: fd.decorrupt(frame), runs, warmup, sync))
     for steps in steps_list:
@@ -142,7 +161,7 @@ def bench_size(codec, net, device: str, dtype: str, size: int, steps_list, runs,
             codec,
             net,
             synthetic_centroids(shape),
-            FlowDecConfig(device=device, dtype=dtype, w_theta=0.0, steps=steps),
+            FlowDecConfig(**base, w_theta=0.0, steps=steps),
         )
         fd.decorrupt(frame)  # first frame: afterwards every frame runs c3
 
@@ -154,7 +173,7 @@ def bench_size(codec, net, device: str, dtype: str, size: int, steps_list, runs,
             raise RuntimeError("c3 did not run although w_theta = 0")
         add(f"full {steps} steps (c3 forced)", ms)
     if dtype == "float32":
-        dpm = dec_dpm_for(codec, net, device)
+        dpm = dec_dpm_for(codec, net, device, frozen)
         steps = dpm.model.config.num_inference_steps
         ms = timed(lambda: dpm.decorrupt_batch(frame[None]), runs, warmup, sync)
         add(f"dec-dpm ({steps} DDIM steps)", ms)
@@ -171,6 +190,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--devices", nargs="+", default=None, help="default: cpu, and cuda if present")
     p.add_argument("--json", default=None, help="write the rows here")
+    p.add_argument("--graphs", choices=["both", "frozen", "eager"], default="both")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     codec, net, source = load_parts(Path(args.model) if args.model else None)
@@ -187,11 +207,20 @@ def main(argv=None) -> int:
         dtypes = ["float32"] + (["bfloat16"] if device.startswith("cuda") else [])
         for dtype in dtypes:
             rows += bench_device(
-                codec, net, device, dtype, args.sizes, args.steps, args.runs, args.warmup
-            )
-    print(f"{'device':<6} {'dtype':<9} {'size':>4}  {'stage':<26} {'ms/frame':>9}")
+                codec, net, device, dtype, args.sizes, args.steps, args.runs, args.warmup,
+                args.graphs,
+            )  # fmt: skip
+    eager = {(r["device"], r["dtype"], r["size"], r["stage"]): r["ms"] for r in rows
+             if r["graphs"] == "eager"}  # fmt: skip
+    head = f"{'device':<6} {'dtype':<9} {'size':>4}  {'stage':<26} {'graphs':<6} {'ms/frame':>9}"
+    print(head + "  frozen/eager")
     for r in rows:
-        print(f"{r['device']:<6} {r['dtype']:<9} {r['size']:>4}  {r['stage']:<26} {r['ms']:>9.1f}")
+        key = (r["device"], r["dtype"], r["size"], r["stage"])
+        ratio = f"{r['ms'] / eager[key]:.2f}x" if r["graphs"] == "frozen" and key in eager else ""
+        print(
+            f"{r['device']:<6} {r['dtype']:<9} {r['size']:>4}  {r['stage']:<26} "
+            f"{r['graphs']:<6} {r['ms']:>9.1f}  {ratio}"
+        )
     if args.json:
         Path(args.json).write_text(
             json.dumps(

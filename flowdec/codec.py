@@ -173,6 +173,33 @@ def tensor_to_frames(x: torch.Tensor) -> np.ndarray:
 # ----------------------------------------------------------------------------- the codec
 
 
+class EncoderPath(nn.Module):
+    """The VAE's encoder then ``quant_conv``: images (B, 3, H, W) -> moments (B, 2C, h, w)."""
+
+    def __init__(self, vae: Any) -> None:
+        super().__init__()
+        self.vae = vae
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        moments = self.vae.encoder(x)
+        if self.vae.quant_conv is not None:
+            moments = self.vae.quant_conv(moments)
+        return moments
+
+
+class DecoderPath(nn.Module):
+    """``post_quant_conv`` then the VAE's decoder: unscaled latents -> images, not clipped."""
+
+    def __init__(self, vae: Any) -> None:
+        super().__init__()
+        self.vae = vae
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        if self.vae.post_quant_conv is not None:
+            z = self.vae.post_quant_conv(z)
+        return self.vae.decoder(z)
+
+
 class LatentCodec(nn.Module):
     """A deterministic latent codec around a diffusers ``AutoencoderKL``.
 
@@ -230,7 +257,8 @@ class LatentCodec(nn.Module):
         return next(self.vae.parameters()).dtype
 
     # -- encode / decode
-    def _check_images(self, x: torch.Tensor) -> None:
+    def check_images(self, x: torch.Tensor) -> None:
+        """Raise :class:`FrameError` unless ``x`` is (B, 3, H, W) with sides the codec takes."""
         if (
             not isinstance(x, torch.Tensor)
             or x.ndim != 4
@@ -245,30 +273,33 @@ class LatentCodec(nn.Module):
 
         For training; :meth:`encode` is what inference uses.
         """
-        self._check_images(x)
+        self.check_images(x)
         x = x.to(device=self.device, dtype=self.dtype)
-        moments = self.vae.encoder(x)
-        if self.vae.quant_conv is not None:
-            moments = self.vae.quant_conv(moments)
-        mean, logvar = torch.chunk(moments, 2, dim=1)
+        mean, logvar = torch.chunk(EncoderPath(self.vae)(x), 2, dim=1)
         return mean, logvar.clamp(-30.0, 20.0)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """Images (B, 3, H, W) in [-1, 1] -> scaled latents (B, C, H/f, W/f)."""
         mean, _ = self.posterior(x)
+        return self.scale(mean)
+
+    def scale(self, mean: torch.Tensor) -> torch.Tensor:
+        """Posterior mean (B, C, h, w) -> scaled latents: ``(mean - shift) * scaling_factor``."""
         return (mean - self.shift) * self.scaling_factor
 
-    def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
-        """Scaled latents (B, C, h, w) -> images (B, 3, fh, fw), not clipped (for training)."""
+    def unscale(self, z: torch.Tensor) -> torch.Tensor:
+        """Scaled latents (B, C, h, w), checked, -> the decoder path's input (:meth:`scale`'s
+        inverse), on the codec's device and dtype."""
         if not isinstance(z, torch.Tensor) or z.ndim != 4 or z.shape[1] != self.latent_channels:
             shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
             raise FrameError(
                 f"expected latents of shape (B, {self.latent_channels}, h, w), got {shape}"
             )
-        z = z.to(device=self.device, dtype=self.dtype) / self.scaling_factor + self.shift
-        if self.vae.post_quant_conv is not None:
-            z = self.vae.post_quant_conv(z)
-        return self.vae.decoder(z)
+        return z.to(device=self.device, dtype=self.dtype) / self.scaling_factor + self.shift
+
+    def decode_raw(self, z: torch.Tensor) -> torch.Tensor:
+        """Scaled latents (B, C, h, w) -> images (B, 3, fh, fw), not clipped (for training)."""
+        return DecoderPath(self.vae)(self.unscale(z))
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Scaled latents (B, C, h, w) -> images (B, 3, f*h, f*w) in [-1, 1]."""

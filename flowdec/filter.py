@@ -68,6 +68,9 @@ class FlowDecConfig:
         device: "cpu", "cuda", "cuda:1", ...
         dtype: "float32" (default), "bfloat16" or "float16" (for GPUs).
         history_size: how many :class:`FrameStats` records :attr:`FlowDec.history` keeps.
+        frozen_graphs: on the CPU in float32, run the codec and a :class:`VelocityNet` as
+            frozen TorchScript graphs (:mod:`flowdec.frozen`, ~0.7x the time, same outputs to
+            ~1e-5); False keeps eager PyTorch. Other devices and dtypes always run eager.
     """
 
     t_theta: float = 0.95
@@ -78,6 +81,7 @@ class FlowDecConfig:
     device: str = "cpu"
     dtype: str = "float32"
     history_size: int = 10000
+    frozen_graphs: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.t_theta <= 1.0:
@@ -247,12 +251,25 @@ class FlowDec(Decorruptor):
             net = net.to(device=device, dtype=self.dtype).eval()
         self.net = net
         self.centroids = centroids
+        self._velocity, self._codec = self._inference_calls()
         self.generator = torch.Generator().manual_seed(self.config.seed)
         self._states: dict[Hashable, StreamState] = {}
         self.history: deque[FrameStats] = deque(maxlen=self.config.history_size)
         self.last_stats: FrameStats | None = None
         self.last_batch_stats: tuple[FrameStats, ...] = ()
         self._check_shapes()
+
+    def _inference_calls(self) -> tuple[VelocityModel, object]:
+        """The velocity call and the object whose ``encode``/``decode`` inference uses."""
+        from flowdec.codec import LatentCodec
+        from flowdec.frozen import FrozenCodec, FrozenVelocity, freezable
+        from flowdec.velocity import VelocityNet
+
+        if not (self.config.frozen_graphs and freezable(self.device, self.dtype)):
+            return self.net, self.codec
+        velocity = FrozenVelocity(self.net) if isinstance(self.net, VelocityNet) else self.net
+        codec = FrozenCodec(self.codec) if isinstance(self.codec, LatentCodec) else self.codec
+        return velocity, codec
 
     def _check_shapes(self) -> None:
         net_cfg = getattr(self.net, "config", None)
@@ -268,6 +285,11 @@ class FlowDec(Decorruptor):
                     f"centroids have shape {self.centroids.shape}, the codec gives "
                     f"{self.codec.latent_channels} channels"
                 )
+
+    @property
+    def velocity(self) -> VelocityModel:
+        """The velocity call inference uses: the net, or its frozen graphs (``frozen_graphs``)."""
+        return self._velocity
 
     # ---- episode state ----------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -334,14 +356,14 @@ class FlowDec(Decorruptor):
         from flowdec.codec import frames_to_tensor
 
         x = frames_to_tensor(frames).to(device=self.device, dtype=self.dtype)
-        return self.codec.encode(x)
+        return self._codec.encode(x)
 
     @torch.no_grad()
     def decode(self, z: torch.Tensor) -> np.ndarray:
         """Latents (B, C, h, w) -> uint8 frames (B, H, W, 3)."""
         from flowdec.codec import tensor_to_frames
 
-        return tensor_to_frames(self.codec.decode(z.to(device=self.device, dtype=self.dtype)))
+        return tensor_to_frames(self._codec.decode(z.to(device=self.device, dtype=self.dtype)))
 
     def draw_noise(self, shape: tuple[int, ...]) -> torch.Tensor:
         """Standard normal noise of ``shape`` from the FlowDec's generator (drawn on the CPU)."""
@@ -377,7 +399,7 @@ class FlowDec(Decorruptor):
         t0 = self._sync()
         noise = self.draw_noise(tuple(z_cor.shape))
         ids_c1 = torch.zeros(b, dtype=torch.long, device=self.device)
-        z_c1 = generate_latents(self.net, z_cor, None, ids_c1, noise, cfg.t_theta, cfg.steps)
+        z_c1 = generate_latents(self._velocity, z_cor, None, ids_c1, noise, cfg.t_theta, cfg.steps)
         t1 = self._sync()
 
         # eq. 12 for every stream that has a previous frame and a centroid
@@ -416,7 +438,13 @@ class FlowDec(Decorruptor):
                 [embedding_id(actions[i]) for i in need_c3], dtype=torch.long, device=self.device
             )
             z3 = generate_latents(
-                self.net, z_cor[idx], diff3.to(self.dtype), ids3, noise[idx], cfg.t_theta, cfg.steps
+                self._velocity,
+                z_cor[idx],
+                diff3.to(self.dtype),
+                ids3,
+                noise[idx],
+                cfg.t_theta,
+                cfg.steps,
             )
             for j, i in enumerate(need_c3):
                 diff = prev[i].z_prev_dec.to(torch.float32) - z3[j].to(torch.float32)

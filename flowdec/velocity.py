@@ -198,6 +198,23 @@ class VelocityNet(nn.Module):
         Returns:
             (B, C, h, w) velocity.
         """
+        x, t_scaled, action_ids, t = self.prepare(z_t, t, z_cur, diff, action_ids)
+        out = self.unet(x, t_scaled, class_labels=action_ids).sample
+        return self.velocity_from_output(out, z_t, z_cur, t)
+
+    def prepare(
+        self,
+        z_t: torch.Tensor,
+        t: torch.Tensor | float,
+        z_cur: torch.Tensor,
+        diff: torch.Tensor | None,
+        action_ids: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Check :meth:`forward`'s inputs and build the U-Net's.
+
+        Returns ``x`` (B, 3C, h, w), the scaled time (B,), the action ids (B,) long and the
+        flow time ``t`` (B,) float32.
+        """
         self.check_latent(z_t, "z_t")
         if z_cur.shape != z_t.shape:
             raise ConfigError(f"z_cur {tuple(z_cur.shape)} must match z_t {tuple(z_t.shape)}")
@@ -222,7 +239,12 @@ class VelocityNet(nn.Module):
         if t.shape[0] != b:
             raise ConfigError(f"t must be a scalar or have {b} entries, got {t.shape[0]}")
         x = torch.cat([z_t, z_cur.to(z_t.dtype), diff.to(z_t.dtype)], dim=1)
-        out = self.unet(x, t * self.config.time_scale, class_labels=action_ids).sample
+        return x, t * self.config.time_scale, action_ids, t
+
+    def velocity_from_output(
+        self, out: torch.Tensor, z_t: torch.Tensor, z_cur: torch.Tensor, t: torch.Tensor
+    ) -> torch.Tensor:
+        """The velocity (B, C, h, w) that the U-Net's output ``out`` means (``prediction``)."""
         if self.config.prediction == "x1_residual":
             x1 = z_cur.to(out.dtype) + out
             one_minus_t = (1.0 - t).clamp_min(self.config.t_clip).to(out.dtype).view(-1, 1, 1, 1)

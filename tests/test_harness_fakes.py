@@ -171,6 +171,19 @@ class Darken(Decorruptor):
         return (frame // 2).astype(np.uint8)
 
 
+class RecordActions(Decorruptor):
+    """Identity that records the action of every frame it is given."""
+
+    name = "record-actions"
+
+    def __init__(self, device: str = "cpu"):
+        self.actions = []
+
+    def _decorrupt(self, frame, action):
+        self.actions.append(action)
+        return frame
+
+
 def test_fake_env_follows_the_contract():
     env = FakeEnv(frame_size=16)
     ep = fake_episodes("val_unseen", 1)[0]

@@ -72,6 +72,21 @@ def _path_length(points: Any) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
 
 
+def _frame_stream(
+    env: Any, episode: Any, n: int, turn_unit: int
+) -> list[tuple[np.ndarray, AtomicAction | None]]:
+    """``n`` consecutive (frame, action since the previous frame) of one episode, first frame
+    with None, so a decorruptor's temporal path (FlowDec's c3) is timed as an episode runs it."""
+    obs = env.reset(episode)
+    out = [(obs["rgb"], None)]
+    for i in range(n - 1):
+        action = AtomicAction.FORWARD_25 if i % 2 == 0 else AtomicAction.turn("left", turn_unit)
+        if env.episode_over:
+            break
+        out.append((env.step(action)["rgb"], action))
+    return out
+
+
 def estimate_run(
     config: EvalConfig, units: list[Unit], ctx: RunContext, workers: int = 1, repeats: int = 3
 ) -> TimeEstimate:
@@ -110,13 +125,19 @@ def estimate_run(
     if corrupted:
         schedule = corruption_schedule(config, corrupted[0])
         corrupt_s = _timed(lambda: schedule(frame, 0), repeats)
+    stream = _frame_stream(env, episodes[0], repeats + 1, config.turn_unit)
     dec_s: dict[str, float] = {}
     for name in config.decorruptors:
         if name == UNWRAPPED:
             continue
         dec = ctx.get_decorruptor(name)
         dec.reset()
-        dec_s[name] = _timed(lambda d=dec: d.decorrupt(frame, None), repeats)
+        dec.decorrupt(frame, None)  # warm-up, then a fresh episode of moving frames
+        dec.reset()
+        start = time.perf_counter()
+        for f, action in stream:
+            dec.decorrupt(f, action)
+        dec_s[name] = (time.perf_counter() - start) / len(stream)
     per_unit = []
     for u in units:
         with_warp = config.warp_episodes is None or u.episode_index < config.warp_episodes

@@ -23,6 +23,7 @@ Checkpoint folder: ``dpm_config.json`` (a :class:`DPMConfig`), ``unet.safetensor
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +41,7 @@ from flowdec.checkpoint import (
 from flowdec.codec import LatentCodec, frames_to_tensor, tensor_to_frames
 from flowdec.decorruptor import Decorruptor
 from flowdec.errors import CheckpointError, ConfigError
+from flowdec.frozen import FrozenCodec, FrozenVelocity, freezable
 from flowdec.velocity import VelocityNet, VelocityNetConfig
 
 DPM_FORMAT = "flowdec-dec-dpm"
@@ -115,15 +117,22 @@ class DPMModel(nn.Module):
         self.net = VelocityNet(self.config.unet, seed=seed)
 
     def forward(
-        self, z_k: torch.Tensor, timesteps: torch.Tensor, z_cor: torch.Tensor
+        self,
+        z_k: torch.Tensor,
+        timesteps: torch.Tensor,
+        z_cor: torch.Tensor,
+        net: Callable[..., torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """Predicted v or noise (B, C, h, w) at integer diffusion ``timesteps`` (B,) or scalar."""
+        """Predicted v or noise (B, C, h, w) at integer diffusion ``timesteps`` (B,) or scalar.
+
+        ``net`` replaces ``self.net``'s call (e.g. a :class:`flowdec.frozen.FrozenVelocity`).
+        """
         b = z_k.shape[0]
         t = torch.as_tensor(timesteps, device=z_k.device).float().reshape(-1).expand(b)
         # VelocityNet multiplies t by time_scale: feed k / time_scale so the embedding sees k
         t = t / self.config.unet.time_scale
         ids = torch.zeros(b, dtype=torch.long, device=z_k.device)
-        return self.net(z_k, t, z_cor, None, ids)
+        return (net or self.net)(z_k, t, z_cor, None, ids)
 
     def train_scheduler(self):
         from diffusers import DDPMScheduler
@@ -168,11 +177,17 @@ class DPMModel(nn.Module):
         return torch.mean((self(z_k, k, z_cor) - target) ** 2)
 
     @torch.no_grad()
-    def sample(self, z_cor: torch.Tensor, seed: int | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        z_cor: torch.Tensor,
+        seed: int | None = None,
+        net: Callable[..., torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         """DDIM (eta 0) from seeded noise, conditioned on z_cor (B, C, h, w); returns (B, C, h, w).
 
         Each sample's noise is drawn from its own generator seeded with ``seed`` (default the
-        config's), so a frame's result does not depend on its batch neighbours.
+        config's), so a frame's result does not depend on its batch neighbours. ``net`` as in
+        :meth:`forward`.
         """
         seed = self.config.seed if seed is None else seed
         shape = z_cor.shape[1:]
@@ -182,7 +197,7 @@ class DPMModel(nn.Module):
         sched = self.sample_scheduler()
         z = z * sched.init_noise_sigma
         for k in sched.timesteps:
-            pred = self(z, k.to(z.device), z_cor)
+            pred = self(z, k.to(z.device), z_cor, net)
             z = sched.step(pred, k, z, eta=0.0).prev_sample
         return z
 
@@ -191,12 +206,18 @@ class DecDPM(Decorruptor):
     """Decorruptor: encode the corrupted frame, sample the clean latent with DDIM, decode.
 
     No temporal state: every frame is restored on its own (the action is ignored).
+    ``frozen_graphs`` runs the codec and U-Net as frozen TorchScript graphs on the CPU in
+    float32, as :class:`~flowdec.filter.FlowDec` does by default, so their latencies compare.
     """
 
     name = "dec-dpm"
 
     def __init__(
-        self, model: DPMModel, codec: LatentCodec, device: str | torch.device = "cpu"
+        self,
+        model: DPMModel,
+        codec: LatentCodec,
+        device: str | torch.device = "cpu",
+        frozen_graphs: bool = True,
     ) -> None:
         if model.config.unet.latent_channels != codec.latent_channels:
             raise ConfigError(
@@ -206,13 +227,16 @@ class DecDPM(Decorruptor):
         self.model = model.to(device).eval()
         self.codec = codec.to(device).eval()
         self.device = torch.device(device)
+        self._velocity, self._codec = self.model.net, self.codec
+        if frozen_graphs and freezable(self.device, self.codec.dtype):
+            self._velocity, self._codec = FrozenVelocity(self.model.net), FrozenCodec(self.codec)
 
     @torch.no_grad()
     def decorrupt_batch(self, frames: np.ndarray) -> np.ndarray:
         """uint8 frames (B, H, W, 3) -> restored uint8 frames (B, H, W, 3)."""
         x = frames_to_tensor(frames).to(self.device)
-        z = self.model.sample(self.codec.encode(x))
-        return tensor_to_frames(self.codec.decode(z))
+        z = self.model.sample(self._codec.encode(x), net=self._velocity)
+        return tensor_to_frames(self._codec.decode(z))
 
     def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
         return self.decorrupt_batch(frame[None])[0]
@@ -235,7 +259,9 @@ class DecDPM(Decorruptor):
         return folder
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path, device: str | torch.device = "cpu") -> DecDPM:
+    def from_pretrained(
+        cls, folder: str | Path, device: str | torch.device = "cpu", frozen_graphs: bool = True
+    ) -> DecDPM:
         """Load a folder written by :meth:`save_pretrained`; bad files raise CheckpointError."""
         folder = Path(folder)
         meta = read_versioned_json(folder / CONFIG_NAME, DPM_FORMAT_VERSION, DPM_FORMAT, "Dec-DPM")
@@ -246,14 +272,16 @@ class DecDPM(Decorruptor):
         model = DPMModel(config, seed=None)
         load_module_state(model.net, folder / WEIGHTS_NAME)
         codec = LatentCodec.from_pretrained(folder / CODEC_SUBDIR)
-        return cls(model, codec, device=device)
+        return cls(model, codec, device=device, frozen_graphs=frozen_graphs)
 
 
 #: where a trained default Dec-DPM-style baseline ships (if one was trained)
 DEFAULT_DPM_DIR = Path(__file__).resolve().parent.parent / "pretrained" / "dec-dpm-128"
 
 
-def load_dec_dpm(path: str | Path | None = None, device: str | torch.device = "cpu") -> DecDPM:
+def load_dec_dpm(
+    path: str | Path | None = None, device: str | torch.device = "cpu", frozen_graphs: bool = True
+) -> DecDPM:
     """Registry factory: the Dec-DPM-style baseline from ``path`` (default: the shipped one)."""
     folder = Path(path) if path is not None else DEFAULT_DPM_DIR
     if not folder.is_dir():
@@ -261,4 +289,4 @@ def load_dec_dpm(path: str | Path | None = None, device: str | torch.device = "c
             f"no Dec-DPM checkpoint at {folder}; train one with "
             "`python -m flowdec.training.train_dpm --data data/pairs-train --out DIR`"
         )
-    return DecDPM.from_pretrained(folder, device=device)
+    return DecDPM.from_pretrained(folder, device=device, frozen_graphs=frozen_graphs)
