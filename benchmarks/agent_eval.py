@@ -93,6 +93,12 @@ def main(argv=None) -> int:
     p.add_argument("--turn-unit", type=int, default=None, help="check the checkpoint's unit")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--agents", default="random,lm", help="comma list of lm, random, oracle")
+    p.add_argument(
+        "--stop-margins",
+        default="",
+        help="comma list of LM agent stop margins, each its own lm condition ('': the "
+        "checkpoint's own)",
+    )
     p.add_argument("--out", default=None, help="JSON file for the summary and per-episode rows")
     args = p.parse_args(argv)
 
@@ -107,6 +113,7 @@ def main(argv=None) -> int:
 
     t_start = time.time()
     agent = LMNavAgent.from_pretrained(args.checkpoint, device="cpu")
+    margins = [float(m) for m in args.stop_margins.split(",") if m] or [None]
     unit = agent.config.turn_unit
     if args.turn_unit is not None and args.turn_unit != unit:
         p.error(f"the checkpoint turns {unit} degrees, not {args.turn_unit}")
@@ -118,9 +125,13 @@ def main(argv=None) -> int:
         frame_size=args.frame_size, turn_unit=unit, max_steps=args.max_steps, render_depth=False
     )
 
-    def lm(i):
-        agent._rng = np.random.default_rng([args.seed, i])
-        return agent
+    def lm_with(margin):
+        def make(i):
+            agent._rng = np.random.default_rng([args.seed, i])
+            agent.stop_margin = agent.config.stop_margin if margin is None else margin
+            return agent
+
+        return make
 
     results: dict[str, dict] = {}
     rows: dict[str, list] = {}
@@ -139,9 +150,11 @@ def main(argv=None) -> int:
     if "oracle" in wanted:
         conditions.append(("oracle_text/clean", lambda i: OracleTextAgent(env, unit), None))
     if "lm" in wanted:
-        conditions.append(("lm_agent/clean", lm, None))
-        for name in [c for c in args.corruptions.split(",") if c]:
-            conditions.append((f"lm_agent/{name}", lm, name))
+        for margin in margins:
+            tag = "lm_agent" if margin is None else f"lm_agent[stop_margin={margin:g}]"
+            conditions.append((f"{tag}/clean", lm_with(margin), None))
+            for name in [c for c in args.corruptions.split(",") if c]:
+                conditions.append((f"{tag}/{name}", lm_with(margin), name))
     for key, make, corruption in conditions:
         t0 = time.time()
         rows[key] = run_episodes(make, env, episodes, corruption, args.severity, args.seed, key)

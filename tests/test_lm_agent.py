@@ -169,6 +169,31 @@ def test_agent_depends_on_the_image_and_checks_frames():
     assert not torch.allclose(first_logits(model, f1), first_logits(model, f2))
 
 
+def test_stop_margin_makes_stop_win_only_by_the_margin(monkeypatch):
+    model = tiny_model(4, constrained=True)
+    lm_forward = model.lm.forward
+
+    def stop_favoured(*args, **kwargs):  # the stop token's logit 20 above what it was
+        out = lm_forward(*args, **kwargs)
+        out.logits[..., model.stop_id] += 20.0
+        return out
+
+    monkeypatch.setattr(model.lm, "forward", stop_favoured)
+    f = frames(3, 7)
+    plain, margin = LMNavAgent(model), LMNavAgent(model, stop_margin=40.0)
+    assert [plain.act(obs(x))["action"] for x in f] == [0, 0, 0]
+    assert 0 not in {margin.act(obs(x))["action"] for x in f}
+    for text in margin.texts:
+        assert parse_action(text, "navid", 15, max_repeat=3).atomic[0] != AtomicAction.STOP
+    for bad in (-1.0, float("inf"), "big"):
+        with pytest.raises(ConfigError, match="stop_margin"):
+            LMNavAgent(model, stop_margin=bad)
+        with pytest.raises(ConfigError, match="stop_margin"):
+            LMAgentConfig(stop_margin=bad)
+    assert LMNavAgent(tiny_model(stop_margin=2.5)).stop_margin == 2.5  # the checkpoint's default
+    assert LMNavAgent(tiny_model(stop_margin=2.5), stop_margin=0).stop_margin == 0.0
+
+
 def model_answer(model: LMNavModel, frame: np.ndarray) -> str:
     agent = LMNavAgent(model)
     agent.act(obs(frame))

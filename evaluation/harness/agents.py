@@ -96,11 +96,19 @@ def lm_agent(
     checkpoint: str | None = None,
     device: str | None = None,
     on_parse_error: str = "forward",
+    stop_margin: float | None = None,
 ) -> Any:
     """The learned LM agent (frames + instruction -> NaVid text), from its shipped checkpoint
-    (``policies/pretrained/lm-agent``) or ``checkpoint=<folder>``."""
+    (``policies/pretrained/lm-agent``) or ``checkpoint=<folder>``; ``stop_margin`` as in
+    :class:`policies.lm_agent.LMNavAgent`."""
     cls = _seeded_lm_agent_class()
-    agent = cls.from_pretrained(checkpoint, device=device, on_parse_error=on_parse_error, seed=seed)
+    agent = cls.from_pretrained(
+        checkpoint,
+        device=device,
+        on_parse_error=on_parse_error,
+        seed=seed,
+        stop_margin=stop_margin,
+    )
     unit = getattr(agent.config, "turn_unit", turn_unit)
     if unit != turn_unit:
         raise ConfigError(

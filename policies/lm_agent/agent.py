@@ -11,6 +11,11 @@ Parse-failure rule (documented, counted in ``stats["parse_failures"]``): when th
 raises :class:`flowdec.ActionParseError`, the agent executes ``on_parse_error``: "forward" (the
 default: one 25 cm step, cheap and keeps the episode alive), "stop" (ends the episode) or
 "random" (NaVid's own rule: a random non-stop action drawn from the agent's seeded generator).
+
+Decoding is greedy. ``stop_margin`` makes STOP harder: the "stop" token's logit must win by more
+than the margin. It is a decoding setting saved in the checkpoint's config
+(``LMAgentConfig.stop_margin``, chosen on val_seen by ``benchmarks/agent_eval.py
+--stop-margins``); the argument overrides it without touching the weights.
 """
 
 from __future__ import annotations
@@ -44,13 +49,25 @@ class LMNavAgent:
         model: the model (put in eval mode here).
         on_parse_error: the parse-failure rule, see the module docstring.
         seed: seeds the generator of the "random" rule.
+        stop_margin: logit margin that "stop" must win by (>= 0; None: the checkpoint's).
     """
 
-    def __init__(self, model: LMNavModel, on_parse_error: OnParseError = "forward", seed: int = 0):
+    def __init__(
+        self,
+        model: LMNavModel,
+        on_parse_error: OnParseError = "forward",
+        seed: int = 0,
+        stop_margin: float | None = None,
+    ):
         if on_parse_error not in PARSE_ERROR_RULES:
             raise ConfigError(
                 f"on_parse_error must be one of {PARSE_ERROR_RULES}, got {on_parse_error!r}"
             )
+        if stop_margin is None:
+            stop_margin = model.config.stop_margin
+        if not (isinstance(stop_margin, (int, float)) and 0.0 <= stop_margin < float("inf")):
+            raise ConfigError(f"stop_margin must be a finite number >= 0, got {stop_margin!r}")
+        self.stop_margin = float(stop_margin)
         self.model = model.eval()
         self.config = model.config
         self.on_parse_error = on_parse_error
@@ -102,7 +119,8 @@ class LMNavAgent:
             current=len(hist),
             instruction=self._instruction_ids,
         )
-        return decode(self.model.tokenizer, self.model.generate(feats, step))
+        ids = self.model.generate(feats, step, stop_margin=self.stop_margin)
+        return decode(self.model.tokenizer, ids)
 
     def _fallback(self) -> AtomicAction:
         if self.on_parse_error == "stop":

@@ -8,6 +8,7 @@ tokens, the current frame more tokens, followed by the instruction and the answe
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -44,6 +45,9 @@ class LMAgentConfig:
             hidden state at [SEP], the view class of the instruction's goal landmark in the
             current frame (:mod:`policies.lm_agent.views`, privileged labels). It makes the LM
             find the landmark the instruction names among the visual tokens.
+        stop_margin: decoding: the logit margin by which "stop" must beat the other tokens
+            (0: plain greedy). The agent stops early otherwise; chosen on val_seen by
+            ``benchmarks/agent_eval.py --stop-margins``.
     """
 
     frame_size: int = 64
@@ -64,6 +68,7 @@ class LMAgentConfig:
     history_grad: bool = False
     stop_loss_weight: float = 1.0
     goal_loss_weight: float = 0.0
+    stop_margin: float = 0.0
 
     def __post_init__(self) -> None:
         if self.frame_size < 16 or self.frame_size % 8:
@@ -94,6 +99,8 @@ class LMAgentConfig:
             raise ConfigError(f"aux_loss_weight must be >= 0, got {self.aux_loss_weight}")
         if self.goal_loss_weight < 0:
             raise ConfigError(f"goal_loss_weight must be >= 0, got {self.goal_loss_weight}")
+        if not (isinstance(self.stop_margin, (int, float)) and 0 <= self.stop_margin < math.inf):
+            raise ConfigError(f"stop_margin must be a finite number >= 0, got {self.stop_margin!r}")
         if not 1 <= self.max_repeat <= 3:
             raise ConfigError(f"max_repeat must be 1..3, got {self.max_repeat}")
 

@@ -114,6 +114,7 @@ class LMNavModel(nn.Module):
         )
         self.lm = GPT2LMHeadModel(gpt)
         self.grammar = AnswerGrammar(tokenizer, config.turn_unit, config.max_repeat)
+        self.stop_id = tokenizer.token_to_id("stop")
         # auxiliary head (training only): the answer from the current frame's tokens alone; it
         # grounds the frame encoder fast, before the LM has learnt to attend to visual tokens
         n_cmd = len(all_commands(config.turn_unit, config.max_repeat))
@@ -247,10 +248,19 @@ class LMNavModel(nn.Module):
 
     @torch.no_grad()
     def generate(
-        self, feats: torch.Tensor, step: StepInput, constrained: bool | None = None
+        self,
+        feats: torch.Tensor,
+        step: StepInput,
+        constrained: bool | None = None,
+        stop_margin: float | None = None,
     ) -> list[int]:
-        """Greedy answer ids (without [EOS]) for one step; ``feats`` (F, C, h, w)."""
+        """Greedy answer ids (without [EOS]) for one step; ``feats`` (F, C, h, w).
+
+        ``stop_margin`` (default the config's) is subtracted from the "stop" token's logit: the
+        answer is "stop" only when the model prefers it by more than that margin.
+        """
         constrained = self.config.constrained if constrained is None else constrained
+        stop_margin = self.config.stop_margin if stop_margin is None else stop_margin
         prefix = self.prefix_embeddings(feats, step)
         emb = prefix[None]
         past = None
@@ -264,6 +274,9 @@ class LMNavModel(nn.Module):
             past = res[_CACHE_KW] if _CACHE_KW in res else res.past_key_values
             pos0 += n
             logits = res.logits[0, -1]
+            if stop_margin and self.stop_id is not None:
+                logits = logits.clone()
+                logits[self.stop_id] -= stop_margin
             if constrained:
                 allowed = self.grammar.allowed(out)
                 if not allowed:
