@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -182,6 +183,26 @@ class RecordActions(Decorruptor):
     def _decorrupt(self, frame, action):
         self.actions.append(action)
         return frame
+
+
+class FakeFilter(Decorruptor):
+    """Identity that keeps FlowDec-style per-frame stats: the "c3 pass" runs on every frame
+    with an action, w = frame index."""
+
+    name = "fake-filter"
+
+    def __init__(self, device: str = "cpu"):
+        self.history = []
+
+    def _decorrupt(self, frame, action):
+        i = len(self.history)
+        self.history.append(SimpleNamespace(w=None if action is None else float(i),
+                                            c3_ran=action is not None, fused=False))  # fmt: skip
+        return frame
+
+    def pop_history(self):
+        out, self.history = self.history, []
+        return out
 
 
 def test_fake_env_follows_the_contract():

@@ -93,6 +93,22 @@ def test_two_workers_give_the_same_results_as_one(tmp_path):
     )
 
 
+def test_records_carry_the_filter_stats_of_each_episode_alone(tmp_path):
+    cfg = fake_config(decorruptors=("none", "test_harness_fakes:FakeFilter"))
+    run_eval(cfg, tmp_path, progress=False)
+    records = ResultStore(tmp_path).records()
+    for r in records:
+        if r["decorruptor"] == "none":
+            assert r["filter"] is None
+            continue
+        n = r["frames"]
+        # only this episode's frames: the first has no action, the others ran the "c3 pass"
+        assert r["filter"] == {
+            "frames": n, "c3_ran": n - 1, "fused": 0, "w_mean": (n / 2 if n > 1 else None)
+        }  # fmt: skip
+    assert {r["decorruptor"] for r in records} == {"none", "test_harness_fakes:FakeFilter"}
+
+
 def test_shards_cover_every_unit_exactly_once():
     from test_harness_fakes import fake_episodes
 

@@ -270,7 +270,10 @@ def _method_latency(data: ReportData, method: str) -> dict[str, float | None]:
     )
     dec_peaks = [r["decorruptor_peak_mb"] for r in recs if r.get("decorruptor_peak_mb") is not None]
     agent_peaks = [r["agent_peak_mb"] for r in recs if r.get("agent_peak_mb") is not None]
+    filters = [r["filter"] for r in recs if r.get("filter")]
+    filtered = sum(f["frames"] for f in filters)
     return {
+        "c3_share": sum(f["c3_ran"] for f in filters) / filtered if filtered else None,
         "dec_ms": dec_total / dec_calls if dec_calls else None,
         "dec_median": medians[len(medians) // 2] if medians else None,
         "agent_ms": agent_total / agent_calls if agent_calls else None,
@@ -295,6 +298,7 @@ def table_latency(data: ReportData) -> str:
         f"Decorruptor time / {ref}" if ref else "Ratio",
         "Decorruptor peak MiB",
         "Agent peak MiB",
+        "Frames with the c3 pass",
     ]
     rows = []
     for m, v in lat.items():
@@ -313,6 +317,7 @@ def table_latency(data: ReportData) -> str:
                 ratio,
                 fmt_num(v["dec_peak"], 1),
                 fmt_num(v["agent_peak"], 1),
+                "—" if v["c3_share"] is None else f"{100 * v['c3_share']:.0f}%",
             ]
         )
     return md_table(header, rows)
@@ -666,7 +671,8 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
         table_latency(data),
         "",
         "Peak memory is the extra resident memory during a call "
-        f"(probe: {sorted({r.get('memory_probe') for r in data.records})}).",
+        f"(probe: {sorted({r.get('memory_probe') for r in data.records})}). The last column is "
+        "the share of frames on which FlowDec's temporal pass (c3) ran: its cost on top of c1.",
         "",
         "## 5. Clean-condition cost",
         "",

@@ -234,6 +234,20 @@ def _position(env: Any) -> list[float]:
     return [round(float(c), 4) for c in np.asarray(env.position, dtype=np.float64).reshape(3)]
 
 
+def filter_summary(frame_stats: list[Any]) -> dict[str, Any] | None:
+    """One episode of FlowDec :class:`~flowdec.filter.FrameStats`: how often the temporal pass
+    (c3) ran and was fused, and the mean eq. 12 distance w of the c1 output."""
+    if not frame_stats:
+        return None
+    ws = [s.w for s in frame_stats if getattr(s, "w", None) is not None]
+    return {
+        "frames": len(frame_stats),
+        "c3_ran": sum(bool(getattr(s, "c3_ran", False)) for s in frame_stats),
+        "fused": sum(bool(getattr(s, "fused", False)) for s in frame_stats),
+        "w_mean": float(np.mean(ws)) if ws else None,
+    }
+
+
 def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str, Any]:
     """Run ``unit`` and return its result record (JSON-ready)."""
     ctx.setup()
@@ -246,12 +260,15 @@ def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str
     probe = ctx.probe
     schedule = corruption_schedule(config, unit)
     probed: ProbedDecorruptor | None = None
+    frame_log = None  # a decorruptor's per-frame stats (FlowDec's pop_history), if it keeps them
     if arm.decorruptor == UNWRAPPED:
         actor = agent
     else:
-        probed = ProbedDecorruptor(
-            ctx.get_decorruptor(arm.decorruptor), probe, seed=decorruptor_seed(unit)
-        )
+        decorruptor = ctx.get_decorruptor(arm.decorruptor)
+        frame_log = getattr(decorruptor, "pop_history", None)
+        if frame_log is not None:
+            frame_log()  # drop what earlier episodes left
+        probed = ProbedDecorruptor(decorruptor, probe, seed=decorruptor_seed(unit))
         actor = wrap_agent(agent, probed, config.turn_unit)
     if hasattr(agent, "seed") and callable(agent.seed):
         agent.seed(agent_seed(unit))
@@ -354,6 +371,7 @@ def run_unit(unit: Unit, ctx: RunContext, save_frames: bool = False) -> dict[str
             else ComponentStats().summary("decorruptor")
         ),
         "memory_probe": probe.backend,
+        "filter": filter_summary(frame_log()) if frame_log is not None else None,
     }
     if save_frames and ctx.run_dir is not None and step:
         save_strip(ctx.run_dir, unit, kept)
