@@ -1,14 +1,14 @@
 """Frozen TorchScript graphs of the inference networks: the same calls, faster on the CPU.
 
 ``torch.jit.trace`` + ``torch.jit.freeze`` + ``torch.jit.optimize_for_inference`` fold the weights
-into the graph as constants and let oneDNN fuse the convolutions with their neighbours. On the
-default 128x128 model that takes about 0.7x the eager time per U-Net evaluation and per codec
-decode on 2 CPU cores (``benchmarks/latency.py --compare-eager`` measures it side by side);
-outputs agree with eager PyTorch to ~1e-5.
+into the graph as constants and let oneDNN fuse the convolutions with their neighbours, which
+saves time per U-Net evaluation and per codec call on the CPU (``benchmarks/latency.py`` times
+frozen against eager side by side); outputs agree with eager PyTorch to ~1e-5.
 
 A trace fixes every shape-dependent branch of the traced code, so :class:`FrozenGraphs` traces one
 graph per input signature (shapes, dtypes, device) on first use and keeps the most recent
-``max_graphs``. The graphs hold the weights as they were when traced: these wrappers are for
+``max_graphs``: the first frame of a new size or batch costs a trace (about a second per network
+on 2 cores). The graphs hold the weights as they were when traced: these wrappers are for
 inference only. Build new ones after the weights change (training never uses them).
 
 - :class:`FrozenVelocity`: a :class:`~flowdec.velocity.VelocityNet` call
