@@ -100,7 +100,7 @@ def test_eval_runs_estimates_reports_and_resumes(tmp_path, capsys):
 
 def test_the_estimate_times_decorruptors_on_moving_frames_with_actions():
     """FlowDec's c3 pass only runs on frames after the first: the estimate must time those."""
-    from evaluation.harness.estimate import estimate_run
+    from evaluation.harness.estimate import STREAM_FRAMES, estimate_run
     from evaluation.harness.runner import RunContext
     from evaluation.harness.units import plan_units
 
@@ -109,7 +109,7 @@ def test_the_estimate_times_decorruptors_on_moving_frames_with_actions():
     est = estimate_run(cfg, plan_units(cfg, ctx.episodes), ctx, workers=2, repeats=3)
     actions = ctx.get_decorruptor("test_harness_fakes:RecordActions").actions
     assert actions[0] is None and actions[1] is None  # warm-up, then the stream's first frame
-    assert len(actions) == 5 and all(a is not None for a in actions[2:])
+    assert len(actions) == 1 + STREAM_FRAMES and all(a is not None for a in actions[2:])
     assert est.decorruptor_s["test_harness_fakes:RecordActions"] > 0 and est.workers == 2
     assert est.expected_s > 0
 

@@ -16,6 +16,8 @@ from flowdec.actions import AtomicAction
 
 #: Extra steps on top of the reference path's forward steps (turns, detours, STOP).
 TURN_OVERHEAD = 1.4
+#: Frames of one episode on which the agent and each decorruptor are timed (history grows).
+STREAM_FRAMES = 9
 
 
 @dataclass(frozen=True)
@@ -90,8 +92,9 @@ def _frame_stream(
 def estimate_run(
     config: EvalConfig, units: list[Unit], ctx: RunContext, workers: int = 1, repeats: int = 3
 ) -> TimeEstimate:
-    """Time ``repeats`` calls of the env, the agent, the corruption and each decorruptor on the
-    first episode, and scale by the planned units' expected steps."""
+    """Time ``repeats`` calls of the env, the warp error and the corruption, and the agent and
+    each decorruptor over a stream of :data:`STREAM_FRAMES` frames of the first episode (so
+    memory and temporal passes count), and scale by the planned units' expected steps."""
     ctx.setup()
     env, episodes = ctx.env, ctx.episodes
     lengths = [_path_length(e.reference_path) for e in episodes] or [0.0]
@@ -116,16 +119,21 @@ def estimate_run(
         nxt = env.step(AtomicAction.FORWARD_25)
         K = np.asarray(env.intrinsics, dtype=np.float64)
         warp_s = _timed(lambda: _warp_pair(frame, nxt["rgb"], obs, nxt, K), repeats)
+    stream = _frame_stream(env, episodes[0], max(repeats + 1, STREAM_FRAMES), config.turn_unit)
+    instruction = dict(obs["instruction"])
     agent = ctx.get_agent()
     agent.reset()
-    agent_obs = {"rgb": frame, "instruction": dict(obs["instruction"])}
-    agent_s = _timed(lambda: agent.act(agent_obs, {}, str(episodes[0].episode_id)), repeats)
+    agent.act({"rgb": frame, "instruction": instruction}, {}, str(episodes[0].episode_id))
+    agent.reset()  # warm-up done; an agent with memory slows as its history grows: time a stream
+    start = time.perf_counter()
+    for f, _ in stream:
+        agent.act({"rgb": f, "instruction": instruction}, {}, str(episodes[0].episode_id))
+    agent_s = (time.perf_counter() - start) / len(stream)
     corrupted = [u for u in units if u.arm.corruption != CLEAN]
     corrupt_s = 0.0
     if corrupted:
         schedule = corruption_schedule(config, corrupted[0])
         corrupt_s = _timed(lambda: schedule(frame, 0), repeats)
-    stream = _frame_stream(env, episodes[0], repeats + 1, config.turn_unit)
     dec_s: dict[str, float] = {}
     for name in config.decorruptors:
         if name == UNWRAPPED:
