@@ -13,8 +13,8 @@ batch 1) at each frame size, on the CPU and on CUDA when present:
   size, frame by frame), the paper's competitor class, timed in the same run.
 
 On the CPU in float32 every stage is timed twice, back to back: with the codec and U-Net run as
-frozen TorchScript graphs (``graphs = frozen``, FlowDec's and Dec-DPM's default, see
-``flowdec/frozen.py``) and in eager PyTorch (``graphs = eager``); the frozen/eager ratio is
+frozen TorchScript graphs (``graphs = frozen``, opt-in, see ``flowdec/frozen.py``) and in
+eager PyTorch (``graphs = eager``, the default of FlowDec and Dec-DPM); the frozen/eager ratio is
 printed per stage. ``--graphs frozen`` or ``--graphs eager`` times one of them only.
 
 Timings do not depend on the weights, so without a trained model (``--model`` missing) the

@@ -69,8 +69,9 @@ class FlowDecConfig:
         dtype: "float32" (default), "bfloat16" or "float16" (for GPUs).
         history_size: how many :class:`FrameStats` records :attr:`FlowDec.history` keeps.
         frozen_graphs: on the CPU in float32, run the codec and a :class:`VelocityNet` as
-            frozen TorchScript graphs (:mod:`flowdec.frozen`, ~0.7x the time, same outputs to
-            ~1e-5); False keeps eager PyTorch. Other devices and dtypes always run eager.
+            frozen TorchScript graphs (:mod:`flowdec.frozen`, same outputs to ~1e-5). Off by
+            default: on the 2-core machine a whole frame took 0.85-1.0x the eager time and the
+            codec alone was slower (``benchmarks/latency.py``); other devices always run eager.
     """
 
     t_theta: float = 0.95
@@ -81,7 +82,7 @@ class FlowDecConfig:
     device: str = "cpu"
     dtype: str = "float32"
     history_size: int = 10000
-    frozen_graphs: bool = True
+    frozen_graphs: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.t_theta <= 1.0:

@@ -2,8 +2,11 @@
 
 ``torch.jit.trace`` + ``torch.jit.freeze`` + ``torch.jit.optimize_for_inference`` fold the weights
 into the graph as constants and let oneDNN fuse the convolutions with their neighbours, which
-saves time per U-Net evaluation and per codec call on the CPU (``benchmarks/latency.py`` times
-frozen against eager side by side); outputs agree with eager PyTorch to ~1e-5.
+can save time on the CPU; outputs agree with eager PyTorch to ~1e-5. It is opt-in
+(``FlowDecConfig.frozen_graphs``, ``DecDPM(frozen_graphs=True)``): on the 2-core machine,
+``benchmarks/latency.py`` (which times frozen against eager side by side, four runs) gave
+0.83-1.1x the eager time per U-Net evaluation but a slower codec (1.1-2x), so a whole 5-step
+frame took 0.85-1.0x: no reliable gain there. Measure on your machine first.
 
 A trace fixes every shape-dependent branch of the traced code, so :class:`FrozenGraphs` traces one
 graph per input signature (shapes, dtypes, device) on first use and keeps the most recent

@@ -126,7 +126,8 @@ def test_a_stub_velocity_field_stays_eager():
     def stub(z_t, t, z_cur, diff, action_ids):
         return z_cur - z_t
 
-    fd = FlowDec(tiny_codec(), stub, None, FlowDecConfig(steps=2, temporal_filter=False))
+    cfg = FlowDecConfig(steps=2, temporal_filter=False, frozen_graphs=True)
+    fd = FlowDec(tiny_codec(), stub, None, cfg)
     assert fd.velocity is stub and isinstance(fd._codec, FrozenCodec)
 
 

@@ -207,7 +207,8 @@ class DecDPM(Decorruptor):
 
     No temporal state: every frame is restored on its own (the action is ignored).
     ``frozen_graphs`` runs the codec and U-Net as frozen TorchScript graphs on the CPU in
-    float32, as :class:`~flowdec.filter.FlowDec` does by default, so their latencies compare.
+    float32, as :attr:`~flowdec.filter.FlowDecConfig.frozen_graphs` does for FlowDec (off by
+    default for both, so their latencies compare).
     """
 
     name = "dec-dpm"
@@ -217,7 +218,7 @@ class DecDPM(Decorruptor):
         model: DPMModel,
         codec: LatentCodec,
         device: str | torch.device = "cpu",
-        frozen_graphs: bool = True,
+        frozen_graphs: bool = False,
     ) -> None:
         if model.config.unet.latent_channels != codec.latent_channels:
             raise ConfigError(
@@ -260,7 +261,7 @@ class DecDPM(Decorruptor):
 
     @classmethod
     def from_pretrained(
-        cls, folder: str | Path, device: str | torch.device = "cpu", frozen_graphs: bool = True
+        cls, folder: str | Path, device: str | torch.device = "cpu", frozen_graphs: bool = False
     ) -> DecDPM:
         """Load a folder written by :meth:`save_pretrained`; bad files raise CheckpointError."""
         folder = Path(folder)
@@ -280,7 +281,7 @@ DEFAULT_DPM_DIR = Path(__file__).resolve().parent.parent / "pretrained" / "dec-d
 
 
 def load_dec_dpm(
-    path: str | Path | None = None, device: str | torch.device = "cpu", frozen_graphs: bool = True
+    path: str | Path | None = None, device: str | torch.device = "cpu", frozen_graphs: bool = False
 ) -> DecDPM:
     """Registry factory: the Dec-DPM-style baseline from ``path`` (default: the shipped one)."""
     folder = Path(path) if path is not None else DEFAULT_DPM_DIR
