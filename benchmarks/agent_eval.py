@@ -113,7 +113,9 @@ def main(argv=None) -> int:
 
     t_start = time.time()
     agent = LMNavAgent.from_pretrained(args.checkpoint, device="cpu")
-    margins = [float(m) for m in args.stop_margins.split(",") if m] or [None]
+    from policies.lm_agent.config import check_stop_margin
+
+    margins = [check_stop_margin(float(m)) for m in args.stop_margins.split(",") if m] or [None]
     unit = agent.config.turn_unit
     if args.turn_unit is not None and args.turn_unit != unit:
         p.error(f"the checkpoint turns {unit} degrees, not {args.turn_unit}")

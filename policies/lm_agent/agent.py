@@ -30,6 +30,7 @@ import torch
 from flowdec.actions import AtomicAction
 from flowdec.errors import ActionParseError, ConfigError, FrameError
 from flowdec.parser import parse_action
+from policies.lm_agent.config import check_stop_margin
 from policies.lm_agent.model import LMNavModel, StepInput, select_history
 from policies.lm_agent.tokenizer import decode
 from policies.lm_agent.vision import frames_to_tensor, prepare_frame
@@ -63,11 +64,9 @@ class LMNavAgent:
             raise ConfigError(
                 f"on_parse_error must be one of {PARSE_ERROR_RULES}, got {on_parse_error!r}"
             )
-        if stop_margin is None:
-            stop_margin = model.config.stop_margin
-        if not (isinstance(stop_margin, (int, float)) and 0.0 <= stop_margin < float("inf")):
-            raise ConfigError(f"stop_margin must be a finite number >= 0, got {stop_margin!r}")
-        self.stop_margin = float(stop_margin)
+        self.stop_margin = check_stop_margin(
+            model.config.stop_margin if stop_margin is None else stop_margin
+        )
         self.model = model.eval()
         self.config = model.config
         self.on_parse_error = on_parse_error

@@ -16,6 +16,15 @@ from flowdec.actions import check_turn_unit
 from flowdec.errors import ConfigError
 
 
+def check_stop_margin(value: object) -> float:
+    """``value`` as a stop margin (a finite number >= 0); :class:`ConfigError` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"stop_margin must be a finite number >= 0, got {value!r}")
+    if not 0 <= value < math.inf:
+        raise ConfigError(f"stop_margin must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class LMAgentConfig:
     """Hyperparameters of :class:`policies.lm_agent.model.LMNavModel` and its agent.
@@ -99,8 +108,7 @@ class LMAgentConfig:
             raise ConfigError(f"aux_loss_weight must be >= 0, got {self.aux_loss_weight}")
         if self.goal_loss_weight < 0:
             raise ConfigError(f"goal_loss_weight must be >= 0, got {self.goal_loss_weight}")
-        if not (isinstance(self.stop_margin, (int, float)) and 0 <= self.stop_margin < math.inf):
-            raise ConfigError(f"stop_margin must be a finite number >= 0, got {self.stop_margin!r}")
+        check_stop_margin(self.stop_margin)
         if not 1 <= self.max_repeat <= 3:
             raise ConfigError(f"max_repeat must be 1..3, got {self.max_repeat}")
 
