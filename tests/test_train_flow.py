@@ -232,3 +232,35 @@ def test_encoded_pool_cache_round_trips_and_checks_its_key(tmp_path):
     assert load_latent_pool(tmp_path / "missing.safetensors", key) is None
     path.write_bytes(b"not a safetensors file")
     assert load_latent_pool(path, key) is None  # unreadable cache: encode again
+
+
+def test_fresh_augmentation_trains_and_validates_on_a_fixed_draw(tmp_path):
+    """aug_variants 0: corrupted afresh every step from the kept frames; val uses one fixed draw."""
+    torch.set_num_threads(1)
+    c = codec()
+    data = encode_pairs(pairs(), c, None, aug_variants=0, keep_frames=True, progress=False)
+    assert data.aug_cur is None and data.frames_cur.shape == (96, 16, 16, 3)
+    cfg = FlowTrainConfig(
+        steps=200,
+        batch_size=16,
+        lr=3e-3,
+        lr_min=3e-4,
+        warmup_steps=10,
+        ema_decay=0,
+        val_pairs=16,
+        checkpoint_every=100,
+        rollout_steps=2,
+        aug_variants=0,
+    )
+    result = train(c, data, tmp_path, cfg, NET, noise, progress=False)
+    first, last = np.mean(result.losses[:10]), np.mean(result.losses[-20:])
+    assert last < 0.6 * first, (first, last)
+    val = result.val
+    assert val["val_mse_c1"] < 0.85 * val["val_mse_input"], val
+    # the same fixed draw at every check: the input's error does not move between checks
+    checks = [e for e in result_log(tmp_path) if "val_mse_input" in e]
+    assert len(checks) == 2 and checks[0]["val_mse_input"] == checks[1]["val_mse_input"]
+
+
+def result_log(out) -> list[dict]:
+    return json.loads((out / "training.json").read_text())["log"]

@@ -363,6 +363,20 @@ def _augmented_latents(
     return zc, zp
 
 
+@torch.no_grad()
+def _with_fixed_variant(val: LatentPairs, codec, corruptor, seed: int, device) -> LatentPairs:
+    """``val`` with one seeded corrupted variant encoded (pools (N, 1, C, h, w)).
+
+    Fresh-augmentation runs keep no pool, so the validation metric needs a draw of its own that
+    stays the same across steps and resumes.
+    """
+    gen = _step_generator(seed, -1, salt=99)
+    c_aug, p_aug = corruptor(_to01(val.frames_cur), _to01(val.frames_prev), gen)
+    zc = codec.encode((c_aug.clamp(0, 1) * 2 - 1).to(device)).float().cpu()
+    zp = codec.encode((p_aug.clamp(0, 1) * 2 - 1).to(device)).float().cpu()
+    return dataclasses.replace(val, aug_cur=zc.unsqueeze(1), aug_prev=zp.unsqueeze(1))
+
+
 def train_step_loss(
     net: VelocityNet,
     z1: torch.Tensor,
@@ -586,6 +600,8 @@ def train(
     codec.to(device).eval()
     for p in codec.parameters():
         p.requires_grad_(False)
+    if val is not None and val.aug_cur is None:  # fresh augmentation: fix one draw to judge by
+        val = _with_fixed_variant(val, codec, corruptor, cfg.seed, device)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = _Ema(net, cfg.ema_decay) if cfg.ema_decay > 0 else None
     centroids = centroids_from_latents(data)  # algorithm 1: centroids from all clean pairs
