@@ -24,7 +24,7 @@ FlowDec within 1 dB of the codec; under every corruption FlowDec above input, NL
 
 Example::
 
-    .venv/bin/python benchmarks/quality.py --pairs 64 --threads 2
+    .venv/bin/python benchmarks/quality.py --pairs 64 --threads 2 --png docs/benchmark/quality.png
 """
 
 from __future__ import annotations
@@ -103,6 +103,47 @@ def run_flowdec(fd: FlowDec, prev: np.ndarray, cur: np.ndarray, acts, chunk: int
     return np.concatenate(outs), c3, fused, w_stats
 
 
+def save_examples_png(
+    path: str, clean: np.ndarray, examples: dict[str, dict[str, np.ndarray]], table, index: int
+) -> None:
+    """One row per condition: clean frame, input, NLM, codec and FlowDec, with their PSNR."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = [
+        ("clean", None),
+        ("input", "input"),
+        ("NLM (tuned)", "nlm"),
+        ("codec (ceiling)", "codec"),
+        ("FlowDec", "flowdec"),
+    ]
+    fig, axes = plt.subplots(
+        len(examples), len(cols), figsize=(2.2 * len(cols), 2.3 * len(examples)), squeeze=False
+    )
+    for r, (cond, frames) in enumerate(examples.items()):
+        for c, (title, key) in enumerate(cols):
+            ax = axes[r, c]
+            img = clean if key is None else frames[key]
+            ax.imshow(img)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if key is None:
+                ax.set_ylabel(cond)
+            else:
+                frame_db = float(psnr_batch(img[None], clean[None])[0])
+                mean_db = table[cond][key]
+                ax.set_xlabel(f"{frame_db:.1f} dB (mean {mean_db:.1f})", fontsize=8)
+            if r == 0:
+                ax.set_title(title, fontsize=9)
+    fig.suptitle(f"pair {index}: this frame's PSNR, and the mean over all pairs", fontsize=9)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default=str(DEFAULT_MODEL_DIR))
@@ -119,6 +160,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dpm", default=None, help="Dec-DPM model folder: adds a dec-dpm column")
     p.add_argument("--json", default=None)
+    p.add_argument("--png", default=None, help="write one example pair's restorations here")
+    p.add_argument("--example", type=int, default=0, help="which pair the PNG shows")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     from flowdec.baselines.classical import NLMDecorruptor
@@ -138,6 +181,9 @@ def main(argv=None) -> int:
     t0 = time.time()
     table: dict[str, dict[str, float]] = {}
     extra: dict[str, dict] = {}
+    examples: dict[str, dict[str, np.ndarray]] = {}
+    if not 0 <= args.example < len(cur):
+        raise SystemExit(f"--example {args.example} is not one of the {len(cur)} pairs")
     for cond in ["clean", *args.corruptions]:
         cp = corrupt_all(prev, cond, args.severity, seed=10_000 + args.seed)
         cc = corrupt_all(cur, cond, args.severity, seed=20_000 + args.seed)
@@ -145,22 +191,18 @@ def main(argv=None) -> int:
             "input": psnr_batch(cc, cur).mean(),
             "mean frame": psnr_batch(np.broadcast_to(mean, cur.shape), cur).mean(),
         }
-        best_h, best = None, -np.inf
+        best_h, best, nlm_best_frames = None, -np.inf, cc
         for h in args.nlm_h:
             nlm = NLMDecorruptor(h=h, h_color=h)
-            score = psnr_batch(np.stack([nlm.decorrupt(f) for f in cc]), cur).mean()
+            frames = np.stack([nlm.decorrupt(f) for f in cc])
+            score = psnr_batch(frames, cur).mean()
             if score > best:
-                best_h, best = h, score
+                best_h, best, nlm_best_frames = h, score, frames
         row["nlm"] = best
-        row["codec"] = psnr_batch(
-            np.concatenate(
-                [
-                    c1.decode(c1.encode(cc[i : i + args.chunk]))
-                    for i in range(0, len(cc), args.chunk)
-                ]
-            ),
-            cur,
-        ).mean()
+        codec_frames = np.concatenate(
+            [c1.decode(c1.encode(cc[i : i + args.chunk])) for i in range(0, len(cc), args.chunk)]
+        )
+        row["codec"] = psnr_batch(codec_frames, cur).mean()
         if dpm is not None:
             row["dec-dpm"] = psnr_batch(
                 np.concatenate(
@@ -175,6 +217,13 @@ def main(argv=None) -> int:
         row["flowdec-c1"] = psnr_batch(out_c1, cur).mean()
         out_full, n3, nf, w_stats = run_flowdec(full, cp, cc, acts, args.chunk, temporal=True)
         row["flowdec"] = psnr_batch(out_full, cur).mean()
+        k = args.example
+        examples[cond] = {
+            "input": cc[k],
+            "nlm": nlm_best_frames[k],
+            "codec": codec_frames[k],
+            "flowdec": out_full[k],
+        }
         table[cond] = {k: round(float(v), 2) for k, v in row.items()}
         extra[cond] = {"nlm_h": best_h, "c3_ran": n3, "fused": nf, "pairs": len(cur), **w_stats}
         print(f"{cond}: {table[cond]} {extra[cond]}", flush=True)
@@ -200,6 +249,9 @@ def main(argv=None) -> int:
     print("\ntargets:")
     for k, v in targets.items():
         print(f"  {'met   ' if v else 'MISSED'} {k}")
+    if args.png:
+        save_examples_png(args.png, cur[args.example], examples, table, args.example)
+        print(f"wrote {args.png}")
     if args.json:
         Path(args.json).write_text(
             json.dumps(
