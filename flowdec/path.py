@@ -7,6 +7,13 @@ target velocity is the constant ``z1 - z0``. The loss of eq. 9 is
 
 The path never sees the model: :meth:`LinearPath.sample` returns a :class:`PathSample` and
 :func:`cfm_loss` compares a predicted velocity with its target.
+
+Time weighting (:func:`loss_weights`): ``"uniform"`` is eq. 9. ``"x1"`` weights each sample by
+``(1 - t)^2``, which on the straight path turns the velocity error into the error of the implied
+data-point estimate: ``(1 - t)^2 |v - (z1 - z0)|^2 = |z_t + (1 - t) v - z1|^2``. Both have the
+same minimiser at every ``t`` (the conditional mean velocity); they differ in which times the
+network's capacity goes to (``"x1"`` gives low ``t``, where a clean estimate is hardest, the
+largest share).
 """
 
 from __future__ import annotations
@@ -58,10 +65,35 @@ def sample_times(
     return torch.rand(batch, generator=generator).to(device)
 
 
-def cfm_loss(velocity: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Eq. 9: mean squared error between predicted ``velocity`` and ``target`` (scalar)."""
+#: time weightings of the loss (see the module doc)
+LOSS_WEIGHTINGS: tuple[str, ...] = ("uniform", "x1")
+
+
+def loss_weights(t: torch.Tensor, weighting: str = "uniform") -> torch.Tensor | None:
+    """Per-sample loss weights (B,) for flow times ``t`` (B,); None for ``"uniform"`` (eq. 9)."""
+    if weighting == "uniform":
+        return None
+    if weighting == "x1":
+        return (1.0 - t.float()) ** 2
+    raise ConfigError(f"loss weighting must be one of {LOSS_WEIGHTINGS}, got {weighting!r}")
+
+
+def cfm_loss(
+    velocity: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Eq. 9: mean squared error between predicted ``velocity`` and ``target`` (scalar).
+
+    ``weights`` (B,), if given, scales each sample's mean squared error (see :func:`loss_weights`).
+    """
     if velocity.shape != target.shape:
         raise ConfigError(
             f"velocity {tuple(velocity.shape)} and target {tuple(target.shape)} differ in shape"
         )
-    return torch.mean((velocity.float() - target.float()) ** 2)
+    err = (velocity.float() - target.float()) ** 2
+    if weights is None:
+        return torch.mean(err)
+    if weights.shape != (err.shape[0],):
+        raise ConfigError(
+            f"weights {tuple(weights.shape)} must be ({err.shape[0]},), one per sample"
+        )
+    return torch.mean(err.flatten(1).mean(1) * weights.to(err.device, err.dtype))

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from flowdec.errors import ConfigError
-from flowdec.path import LinearPath, cfm_loss, sample_times
+from flowdec.path import LinearPath, cfm_loss, loss_weights, sample_times
 from flowdec.solver import EulerSolver, start_point
 
 
@@ -29,6 +29,21 @@ def test_cfm_loss_is_the_mean_squared_error():
     assert cfm_loss(target, target).item() == 0.0
     with pytest.raises(ConfigError):
         cfm_loss(v, target.T)
+
+
+def test_x1_weighting_is_the_error_of_the_implied_clean_estimate():
+    g = torch.Generator().manual_seed(1)
+    z0, z1, v = (torch.randn(4, 2, 3, 3, generator=g) for _ in range(3))
+    t = torch.tensor([0.0, 0.3, 0.7, 0.95])
+    ps = LinearPath().sample(z0, z1, t)
+    x1_hat = ps.z_t + (1 - t).view(-1, 1, 1, 1) * v
+    expected = torch.mean((x1_hat - z1) ** 2)
+    assert cfm_loss(v, ps.target, loss_weights(t, "x1")).item() == pytest.approx(expected.item())
+    assert loss_weights(t, "uniform") is None
+    with pytest.raises(ConfigError, match="weighting"):
+        loss_weights(t, "snr")
+    with pytest.raises(ConfigError, match="one per sample"):
+        cfm_loss(v, ps.target, torch.ones(3))
 
 
 def test_sample_times_are_seeded_and_in_range():

@@ -3,12 +3,14 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from flowdec.actions import AtomicAction as A
 from flowdec.codec import CodecConfig, LatentCodec
 from flowdec.conditions import Condition
 from flowdec.data import FramePair
+from flowdec.errors import ConfigError
 from flowdec.filter import FlowDec
 from flowdec.training import train_flow
 from flowdec.training.train_flow import FlowTrainConfig, encode_pairs, train, train_step_loss
@@ -167,6 +169,27 @@ def test_c3_decorrupts_the_previous_augmented_frame(monkeypatch):
     assert len(rollout) == 2 and all(z.shape[0] == 3 and torch.all(z == 3.0) for z in rollout)
     assert counts == {"c1": 1, "c2": 2, "c3": 3}
     assert int((kinds == Condition.C3).sum()) == 3 and loss.requires_grad
+
+
+def test_x1_loss_weighting_scales_each_sample_by_one_minus_t_squared():
+    b = 8
+    z = torch.randn(b, 4, 8, 8, generator=torch.Generator().manual_seed(2))
+    args = (Recorder(), z, z, z, z, torch.full((b,), 2), 0.0)
+
+    def loss(weighting: str) -> float:
+        cfg = FlowTrainConfig(rollout_steps=1, loss_weighting=weighting)
+        return train_step_loss(*args, torch.Generator().manual_seed(5), cfg)[0].item()
+
+    # the stub predicts zero velocity, so each sample's error is |z1 - z0|^2 (same draws)
+    gen = torch.Generator().manual_seed(5)
+    train_flow.sample_conditions(b, 0.0, gen)
+    z0 = torch.randn(z.shape, generator=gen)
+    t = torch.rand(b, generator=gen)
+    per_sample = ((z - z0) ** 2).flatten(1).mean(1)
+    assert loss("uniform") == pytest.approx(per_sample.mean().item(), rel=1e-5)
+    assert loss("x1") == pytest.approx((per_sample * (1 - t) ** 2).mean().item(), rel=1e-5)
+    with pytest.raises(ConfigError, match="loss_weighting"):
+        FlowTrainConfig(loss_weighting="snr")
 
 
 def test_cli_arguments_parse():

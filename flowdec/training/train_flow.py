@@ -64,7 +64,7 @@ from flowdec.conditions import Condition, build_conditions, condition_weights, s
 from flowdec.data import FramePair
 from flowdec.errors import CheckpointError, ConfigError
 from flowdec.filter import FlowDec, FlowDecConfig, generate_latents
-from flowdec.path import LinearPath, cfm_loss
+from flowdec.path import LOSS_WEIGHTINGS, LinearPath, cfm_loss, loss_weights
 from flowdec.velocity import PREDICTIONS, VelocityNet, VelocityNetConfig, count_parameters
 
 STATE_DIR = "train_state"
@@ -93,6 +93,8 @@ class FlowTrainConfig:
         val_pairs: pairs held out for the validation metric.
         checkpoint_every: steps between resumable checkpoints (and model exports).
         log_every: steps between log lines in ``training.json``.
+        loss_weighting: ``"uniform"`` (eq. 9) or ``"x1"`` (``(1 - t)^2``: the error of the
+            implied clean estimate; :func:`flowdec.path.loss_weights`).
     """
 
     epochs: int = 20
@@ -111,6 +113,7 @@ class FlowTrainConfig:
     val_pairs: int = 32
     checkpoint_every: int = 200
     log_every: int = 20
+    loss_weighting: str = "uniform"
 
     def __post_init__(self) -> None:
         if self.epochs < 1:
@@ -127,6 +130,10 @@ class FlowTrainConfig:
             raise ConfigError("aug_variants and val_pairs must be >= 0, rollout_steps >= 1")
         if self.checkpoint_every < 1 or self.log_every < 1:
             raise ConfigError("checkpoint_every and log_every must be >= 1")
+        if self.loss_weighting not in LOSS_WEIGHTINGS:
+            raise ConfigError(
+                f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {self.loss_weighting!r}"
+            )
 
 
 @dataclass
@@ -412,7 +419,7 @@ def train_step_loss(
     t = torch.rand(b, generator=gen).to(device)
     ps = LinearPath().sample(z0, z1, t)
     v = net(ps.z_t, ps.t, cond.z_cur, cond.diff, cond.action_ids)
-    loss = cfm_loss(v, ps.target)
+    loss = cfm_loss(v, ps.target, loss_weights(ps.t, cfg.loss_weighting))
     counts = {f"c{k}": int((kinds == k).sum()) for k in (1, 2, 3)}
     return loss, counts
 
@@ -532,7 +539,8 @@ def model_card_text(card: dict) -> str:
         f"- wall time: {card['wall_s']:.0f} s on {card['hardware']}",
         f"- lr {cfg['lr']} -> {cfg['lr_min']} cosine, warm-up {cfg['warmup_steps']}, EMA "
         f"{cfg['ema_decay']}, grad clip {cfg['grad_clip']}, aug variants {cfg['aug_variants']}, "
-        f"rollout steps {cfg['rollout_steps']}, seed {cfg['seed']}",
+        f"rollout steps {cfg['rollout_steps']}, loss weighting "
+        f"{cfg.get('loss_weighting', 'uniform')}, seed {cfg['seed']}",
         f"- velocity net: {card['net_params']} parameters, {card['net_config']}",
         f"- codec: {card['codec']}",
         f"- final loss (mean of last {card['loss_window']} steps): {card['final_loss']:.4f}",
@@ -795,6 +803,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="velocity",
         help="what the U-Net outputs: the velocity, or a residual x1 - z_cur (VelocityNetConfig)",
     )
+    p.add_argument(
+        "--loss-weighting",
+        choices=LOSS_WEIGHTINGS,
+        default="uniform",
+        help="uniform: eq. 9; x1: weight (1 - t)^2, the error of the implied clean estimate",
+    )
     p.add_argument("--infer-steps", type=int, default=20, help="Euler steps saved in the config")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -854,6 +868,7 @@ def run(args: argparse.Namespace) -> int:
         val_pairs=args.val_pairs,
         checkpoint_every=args.checkpoint_every,
         log_every=args.log_every,
+        loss_weighting=args.loss_weighting,
     )
     codec = LatentCodec.from_pretrained(args.codec or DEFAULT_CODEC_DIR, device=device)
     net_config = VelocityNetConfig(
