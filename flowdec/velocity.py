@@ -15,9 +15,12 @@ the fastest frequency and all embeddings would look alike. We therefore feed ``t
 Output parameterisation (``prediction``): with ``"velocity"`` the U-Net's output is the velocity
 itself (the release). With ``"x1_residual"`` it is the residual ``r`` of a data-point estimate
 ``x1 = z_cur + r`` and the velocity is ``(x1 - z_t) / max(1 - t, t_clip)``, the straight path's
-velocity towards that estimate. The loss stays eq. 9 on the velocity; only what the network has
-to produce changes: ``r = 0`` reproduces a clean input exactly under Euler, so "leave what is not
-broken" is the easy default rather than something 95% noise has to be steered back to.
+velocity towards that estimate. Only what the network has to produce changes: ``r = 0``
+reproduces a clean input exactly under Euler, so "leave what is not broken" is the easy default
+rather than something 95% noise has to be steered back to. Under eq. 9's uniform weighting the
+division by ``1 - t`` lets samples near t = 1 dominate the gradient; train it with
+``loss_weighting="x1"`` (:func:`flowdec.path.loss_weights`), which makes the loss the error of
+``x1`` itself.
 
 Why UNet2DModel and not our own: it is tested, supports the class embedding we need, runs on the
 CPU and CUDA, and its config round-trips. The default ``(32, 64, 96)`` channels with one layer
