@@ -15,8 +15,10 @@ compare side by side. Prints a table per condition, writes ``--json`` and a ``--
 Example::
 
     .venv/bin/python benchmarks/flow_error.py --pairs 64 --threads 2 \\
-        --model flowdec/pretrained/flowdec-miniworld-128 --model runs/flow-fresh \\
+        --model runs/flow-prev --model flowdec/pretrained/flowdec-miniworld-128 \\
         --json docs/benchmark/flow_error.json --png docs/benchmark/flow_error.png
+
+(``runs/flow-prev``: any other FlowDec folder, here the previous default from git.)
 """
 
 from __future__ import annotations
