@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from quality import corrupt_all, load_pairs  # noqa: E402
+from quality import corrupt_all, load_pairs, save_figure  # noqa: E402
 
 from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec, generate_latents  # noqa: E402
 
@@ -87,9 +87,7 @@ def save_plot(path: str, results: dict, times) -> None:
     axes[0, 0].set_ylabel("latent MSE of x1 estimate (dotted: input)")
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv=None) -> int:

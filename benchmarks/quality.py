@@ -51,6 +51,15 @@ def psnr_batch(out: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return np.minimum(10 * np.log10(255.0**2 / np.maximum(mse, 1e-12)), 100.0)
 
 
+def save_figure(fig, path: str) -> None:
+    """Write a matplotlib figure as a PNG (creating its folder) and close it."""
+    import matplotlib.pyplot as plt
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def load_pairs(directory: str, n: int, seed: int):
     from evaluation.collect import iter_pairs
 
@@ -139,9 +148,7 @@ def save_examples_png(
                 ax.set_title(title, fontsize=9)
     fig.suptitle(f"pair {index}: this frame's PSNR, and the mean over all pairs", fontsize=9)
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv=None) -> int:

@@ -29,7 +29,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from quality import corrupt_all, load_pairs, mean_frame, psnr_batch, run_flowdec  # noqa: E402
+from quality import (  # noqa: E402
+    corrupt_all,
+    load_pairs,
+    mean_frame,
+    psnr_batch,
+    run_flowdec,
+    save_figure,
+)
 
 from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
 
@@ -58,9 +65,7 @@ def save_png(path: str, results: dict, references: dict, steps: list[int]) -> No
         ax.set_ylabel("PSNR (dB)", fontsize=8)
     axes[0][0].legend(fontsize=6)
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv=None) -> int:
