@@ -90,6 +90,16 @@ def main(argv=None) -> int:
     prev, cur, acts = load_pairs(args.data, args.pairs, args.seed)
     mean = mean_frame(None, cur)
     codec = FlowDec.from_pretrained(args.model)
+    # one model per setting, loaded once (run_flowdec resets each to seed 0 before a run)
+    methods = (("flowdec", True), ("flowdec-c1", False))
+    models = {
+        (steps, tt, method): FlowDec.from_pretrained(
+            args.model, steps=steps, t_theta=tt, temporal_filter=temporal
+        )
+        for steps in args.steps
+        for tt in args.t_theta
+        for method, temporal in methods
+    }
     t0 = time.time()
     references: dict[str, dict[str, float]] = {}
     results: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
@@ -112,10 +122,8 @@ def main(argv=None) -> int:
             results[cond][str(steps)] = {}
             for tt in args.t_theta:
                 row = {}
-                for method, temporal in (("flowdec", True), ("flowdec-c1", False)):
-                    fd = FlowDec.from_pretrained(
-                        args.model, steps=steps, t_theta=tt, temporal_filter=temporal
-                    )
+                for method, temporal in methods:
+                    fd = models[(steps, tt, method)]
                     out, _, _, _ = run_flowdec(fd, cp, cc, acts, args.chunk, temporal=temporal)
                     row[method] = round(float(psnr_batch(out, cur).mean()), 2)
                 results[cond][str(steps)][str(tt)] = row
