@@ -23,7 +23,9 @@ one thread while the frame runs; the ONNX sessions are opened at ``--threads`` f
 ``torch-frozen`` (TorchScript graphs) can be added with ``--backends``.
 
 Throughput: ``GFLOP`` per call is counted with torch's ``FlopCounterMode`` on the eager
-networks (for ``full``, c1 plus the c3 share of the extra U-Net evaluations); ``GFLOP/s`` is that
+networks (for ``full``, c1 plus the c3 share of the extra U-Net evaluations; whole frames of
+another size than the model's working size count the networks at the working size, where they
+run, and not the guided upsampling); ``GFLOP/s`` is that
 over the measured time and ``% mm`` its share of the machine's measured 1024x1024 fp32 matmul
 rate at ``--threads`` threads (measured at the start and the end of the run). Frames come from
 ``--data`` (a ``flowdec collect`` folder), resized to each size; a size that is not a multiple of
@@ -251,9 +253,12 @@ def time_case(case: Case, threads: int, record: bool) -> None:
 
 def flops_of(cases: list[Case], eager: dict, steps: int, dpm_steps: int) -> dict:
     """GFLOP per call of each case name at one size, from the eager networks."""
-    enc, dec, unet = eager["encode"], eager["decode"], eager["unet"]
-    out = {"encode": enc, "decode": dec, "unet": unet, "c1": enc + steps * unet + dec}
-    out["dec-dpm"] = enc + dpm_steps * unet + dec
+    out = {name: eager[name] for name in ("encode", "decode", "unet")}
+    # whole frames: the networks at the working size (the frame's own size when it is that)
+    enc, dec, unet = (eager["pipeline"][name] for name in ("encode", "decode", "unet"))
+    out["c1"] = enc + steps * unet + dec
+    # Dec-DPM runs at the frame's own size
+    out["dec-dpm"] = out["encode"] + dpm_steps * out["unet"] + out["decode"]
     if "light decode" in eager:
         out["light decode"] = eager["light decode"]
     for case in cases:
@@ -355,6 +360,16 @@ def main(argv=None) -> int:
             "decode": gflop(lambda z=z: ref.decode(z)),
             "unet": gflop(lambda z=z, t=t, ids=ids: ref.net(z, t, z, z, ids)),
         }
+        ef["pipeline"] = ef
+        if ref.resolution is not None and ref.resolution.needs_resize(*hw):
+            # a whole frame runs its networks at the working size (flowdec.resolution)
+            w0 = resize(f0, (ref.resolution.size, ref.resolution.size))
+            zw = ref.encode(w0)
+            ef["pipeline"] = {
+                "encode": gflop(lambda w0=w0: ref.encode(w0)),
+                "decode": gflop(lambda zw=zw: ref.decode(zw)),
+                "unet": gflop(lambda zw=zw, t=t, ids=ids: ref.net(zw, t, zw, zw, ids)),
+            }
         if light_module is not None:
             ef["light decode"] = gflop(lambda z=z: light_module(z))
         if has_dpm:

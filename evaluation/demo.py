@@ -50,6 +50,22 @@ DEMO_DECORRUPTORS: tuple[str, ...] = ("flowdec", "nlm")
 #: FlowDec with 3 Euler steps: on the shipped weights the best PSNR and the least time
 #: (``docs/benchmark/quality_3steps.json``).
 DEMO_DECORRUPTOR_KWARGS: dict[str, dict] = {"flowdec": {"steps": 3}}
+#: FlowDec's backend when ONNX Runtime is installed (the ``onnx`` extra): the same records as
+#: eager torch within tolerance at about 0.6x its time per frame (``docs/benchmark/issue21/``).
+DEMO_FAST_BACKEND = "onnxruntime"
+
+
+def demo_decorruptor_kwargs() -> dict[str, dict]:
+    """The demo's decorruptor arguments: :data:`DEMO_DECORRUPTOR_KWARGS`, with FlowDec on
+    :data:`DEMO_FAST_BACKEND` where its package is installed (eager torch otherwise)."""
+    import importlib.util
+
+    kwargs = {k: dict(v) for k, v in DEMO_DECORRUPTOR_KWARGS.items()}
+    if importlib.util.find_spec(DEMO_FAST_BACKEND) is not None:
+        kwargs.setdefault("flowdec", {})["backend"] = DEMO_FAST_BACKEND
+    return kwargs
+
+
 #: Agents the demo tries, best first.
 DEMO_AGENTS: tuple[str, ...] = ("lm-agent", "oracle-text", "random-text")
 #: Unseen houses at the difficulty the shipped LM agent was trained on (4-8 m, 0-1 rooms).
@@ -159,7 +175,7 @@ def demo_config(args: argparse.Namespace) -> tuple[EvalConfig, list[str]]:
         episode_source=DEMO_EPISODE_SOURCE,
         torch_threads=max(1, (os.cpu_count() or 1) // max(1, args.workers)),
         warp_episodes=DEMO_WARP_EPISODES,
-        decorruptor_kwargs={k: dict(v) for k, v in DEMO_DECORRUPTOR_KWARGS.items()},
+        decorruptor_kwargs=demo_decorruptor_kwargs(),
     )
     cfg, notes = choose_agent(base, args.agent)
     decs, more = choose_decorruptors(cfg, args.decorruptors)
@@ -205,6 +221,9 @@ def run(args: argparse.Namespace) -> int:
             f"{', '.join(config.corruptions)} (severity 3); {episodes_n} {config.split} episodes, "
             f"{config.frame_size} px, step cap {config.max_steps}; {args.workers} worker(s)."
         )
+        if "flowdec" in config.decorruptors:
+            backend = config.decorruptor_kwargs.get("flowdec", {}).get("backend", "torch")
+            say(f"FlowDec runs on the {backend!r} backend.")
         ctx = RunContext(config)
         try:
             ctx.setup()

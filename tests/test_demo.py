@@ -88,3 +88,21 @@ def test_demo_on_the_real_world_smoke(tmp_path, capsys):
     assert "Paired decision fidelity" in out and "| nlm | Decision fidelity |" in out
     assert "| nlm | PSNR |" in out and "flowdec demo: significance: " in out
     assert "val_unseen-near episodes" in out
+
+
+def test_demo_runs_flowdec_on_onnx_runtime_only_where_it_is_installed(monkeypatch):
+    import importlib.util
+
+    real_find_spec = importlib.util.find_spec
+    kwargs = demo.demo_decorruptor_kwargs()
+    assert kwargs["flowdec"]["steps"] == demo.DEMO_DECORRUPTOR_KWARGS["flowdec"]["steps"]
+    expected = demo.DEMO_FAST_BACKEND if real_find_spec(demo.DEMO_FAST_BACKEND) else None
+    assert kwargs["flowdec"].get("backend") == expected
+
+    def without_ort(name, *a, **kw):
+        return None if name == demo.DEMO_FAST_BACKEND else real_find_spec(name, *a, **kw)
+
+    monkeypatch.setattr(importlib.util, "find_spec", without_ort)
+    assert "backend" not in demo.demo_decorruptor_kwargs()["flowdec"]
+    # the module's own table is never changed by a call
+    assert "backend" not in demo.DEMO_DECORRUPTOR_KWARGS["flowdec"]

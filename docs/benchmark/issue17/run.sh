@@ -10,6 +10,8 @@
 #   NF  fidelity episodes per condition     FS  replayed steps per episode
 #   NC  closed-loop episodes per condition  NCLEAN  closed-loop clean episodes
 #   METHODS  arms (none = unwrapped)        WORKERS  worker processes (1 thread each)
+#   BACKEND  FlowDec's backend: torch (default) or onnxruntime (the same records within
+#            tolerance, about half the time per frame; docs/benchmark/backends/)
 set -euo pipefail
 OUT=${1:?usage: run.sh OUT [fidelity|closed-loop|all]}
 WHAT=${2:-all}
@@ -19,12 +21,14 @@ NC=${NC:-50}
 NCLEAN=${NCLEAN:-$NC}
 WORKERS=${WORKERS:-1}
 METHODS=${METHODS:-none,flowdec,flowdec-c1,dec-dpm,nlm,bilateral,median}
+BACKEND=${BACKEND:-torch}
 SPLITS=${SPLITS:-val_unseen-near val_unseen}
 cd "$(dirname "$0")/../../.."
 export PYOPENGL_PLATFORM=egl OMP_NUM_THREADS=1 PYTHONPATH=$PWD
 PY=${PY:-python}
 COMMON=(--agent lm-agent --decorruptors "$METHODS"
         --decorruptor-arg flowdec.steps=3 --decorruptor-arg flowdec-c1.steps=3
+        --decorruptor-arg flowdec.backend="$BACKEND" --decorruptor-arg flowdec-c1.backend="$BACKEND"
         --corruptions destructive --severities 3 --max-steps 500
         --workers "$WORKERS" --threads 1 --no-progress)
 for split in $SPLITS; do
