@@ -18,6 +18,9 @@ gymnasium 1.x: the wrapper records its constructor arguments
 ``gymnasium.utils.env_checker.check_env`` passes; ``reset(seed=s)`` reseeds the decorruptors too
 (:meth:`flowdec.stream.FrameCleaner.start_episode`), so a seeded reset is deterministic with
 FlowDec's noise. Fail-open and copies: see :mod:`flowdec.stream`.
+
+A gymnasium *vector* env (several sub-envs stepped together): :mod:`adapters.gym_vector` cleans
+all sub-envs' frames in one batched call.
 """
 
 from __future__ import annotations
@@ -50,6 +53,29 @@ def miniworld_action_map(turn_unit: int) -> dict[int, AtomicAction]:
     }
 
 
+#: env action -> AtomicAction or None: a mapping or a callable (None: habitat ids under turn_unit)
+ActionToAtomic = Mapping[Any, AtomicAction | None] | Callable[[Any], AtomicAction | None] | None
+
+
+def check_action_to_atomic(action_to_atomic: Any) -> ActionToAtomic:
+    """Return ``action_to_atomic`` if it is None, a mapping or a callable, else ConfigError."""
+    if action_to_atomic is not None and not (
+        isinstance(action_to_atomic, Mapping) or callable(action_to_atomic)
+    ):
+        raise ConfigError(f"action_to_atomic must be a mapping or callable: {action_to_atomic!r}")
+    return action_to_atomic
+
+
+def to_atomic(action: Any, action_to_atomic: ActionToAtomic, turn_unit: int) -> AtomicAction | None:
+    """The atomic step an env action stands for under ``action_to_atomic`` (None: not one)."""
+    if action_to_atomic is None:
+        return atomic_from_habitat(action, turn_unit)
+    if isinstance(action_to_atomic, Mapping):
+        key = action.item() if isinstance(action, np.ndarray | np.integer) else action
+        return action_to_atomic.get(key)
+    return action_to_atomic(action)
+
+
 class FlowDecObservationWrapper(
     gymnasium.ObservationWrapper, gymnasium.utils.RecordConstructorArgs
 ):
@@ -75,9 +101,7 @@ class FlowDecObservationWrapper(
         decorruptor: Decorruptor | None = None,
         *,
         turn_unit: int,
-        action_to_atomic: Mapping[Any, AtomicAction | None]
-        | Callable[[Any], AtomicAction | None]
-        | None = None,
+        action_to_atomic: ActionToAtomic = None,
         strict: bool = False,
         rgb_key: str = "rgb",
         channel_order: ChannelOrder = "rgb",
@@ -96,12 +120,7 @@ class FlowDecObservationWrapper(
             plugin_manager=plugin_manager,
         )
         gymnasium.ObservationWrapper.__init__(self, env)
-        if action_to_atomic is not None and not (
-            isinstance(action_to_atomic, Mapping) or callable(action_to_atomic)
-        ):
-            raise ConfigError(
-                f"action_to_atomic must be a mapping or callable: {action_to_atomic!r}"
-            )
+        check_action_to_atomic(action_to_atomic)
         self.turn_unit = check_turn_unit(turn_unit)
         self.cleaner = FrameCleaner(
             decorruptor,
@@ -123,13 +142,7 @@ class FlowDecObservationWrapper(
 
     def to_atomic(self, action: Any) -> AtomicAction | None:
         """The atomic step an env action stands for (None: not one)."""
-        mapping = self.action_to_atomic
-        if mapping is None:
-            return atomic_from_habitat(action, self.turn_unit)
-        if isinstance(mapping, Mapping):
-            key = action.item() if isinstance(action, np.ndarray | np.integer) else action
-            return mapping.get(key)
-        return mapping(action)
+        return to_atomic(action, self.action_to_atomic, self.turn_unit)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

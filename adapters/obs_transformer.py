@@ -2,10 +2,13 @@
 
 habitat-baselines applies its ``ObservationTransformer`` list to every *batch* of observations (one
 row per environment) after ``envs.step(actions)``: ``apply_obs_transforms_batch(batch_obs(obs),
-transforms)``. :class:`FlowDecObservationTransformer` cleans the RGB rows, one
-:class:`~flowdec.stream.FrameCleaner` (and one decorruptor) per environment, and gives back a
+transforms)``. :class:`FlowDecObservationTransformer` cleans the RGB rows and gives back a
 batch of the type it was given (habitat's ``TensorDict`` stays a ``TensorDict``, so NaVILA's
-``batch[0]["rgb"]`` works), with the same dtype and device.
+``batch[0]["rgb"]`` works), with the same dtype and device. With a decorruptor that batches
+(:class:`~flowdec.decorruptor.MultiStreamDecorruptor`: FlowDec, Dec-DPM) ONE decorruptor serves
+every environment, one stream id per env, and each batch is ONE ``decorrupt_batch`` call; other
+decorruptors get one instance (and one :class:`~flowdec.stream.FrameCleaner`) per environment,
+row by row (:class:`~flowdec.stream.MultiStreamCleaner` does both).
 
 Nothing here imports habitat when this module is imported. With habitat-baselines installed:
 
@@ -31,7 +34,8 @@ transformer's own structured node (lower-case keys), a mapping works too:
 - ``turn_unit``: v0.1.7 defaults to the task config's ``SIMULATOR.TURN_ANGLE`` (and must equal
   it); required on 0.3.x;
 - ``rgb_key`` (``"rgb"``), ``strict`` (False), ``channel_order`` (``"rgb"``),
-  ``follow_vector_envs`` (True).
+  ``follow_vector_envs`` (True), ``batch_streams`` (True: one batched call when the decorruptor
+  can; False: one decorruptor per env, row by row).
 
 An unknown key is a :class:`~flowdec.errors.ConfigError`.
 
@@ -47,7 +51,8 @@ Rules: the first batch starts an episode in every environment; a done env's next
 episode's first frame (action None); a row whose env did not report a step since the previous
 batch, or whose action is not a habitat action, gets ``action=None`` mid-episode. Fail-open per
 row (:mod:`flowdec.stream`): a row whose cleaning fails is the caller's own; ``strict=True``
-raises.
+raises. When a batched call fails, the rows are retried one by one, so one bad row does not
+cost the others; failures are counted per env (``envs[i].num_failures``).
 """
 
 from __future__ import annotations
@@ -58,7 +63,7 @@ import os
 import runpy
 import sys
 import weakref
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -68,7 +73,7 @@ from adapters._common import atomic_from_habitat
 from flowdec.actions import AtomicAction, check_turn_unit
 from flowdec.decorruptor import DECORRUPTORS, Decorruptor
 from flowdec.errors import ConfigError, FrameError, RegistryError
-from flowdec.stream import ChannelOrder, FrameCleaner
+from flowdec.stream import ChannelOrder, FrameCleaner, MultiStreamCleaner, StreamCounts
 
 #: The name the transformer is registered under (``ENABLED_TRANSFORMS`` / ``type``).
 TRANSFORMER_NAME = "FlowDecObservationTransformer"
@@ -87,6 +92,7 @@ SETTINGS: dict[str, Any] = {
     "channel_order": "rgb",
     "device": None,
     "follow_vector_envs": True,
+    "batch_streams": True,
 }
 _MISSING_MARK = "???"  # omegaconf's MISSING
 
@@ -96,15 +102,23 @@ class FlowDecObservationTransformer(torch.nn.Module):
 
     Args:
         decorruptor: a zero-argument factory returning a new :class:`~flowdec.Decorruptor`
-            (one is made per environment), or one Decorruptor (batches of one env only).
+            (called once if its product batches, else once per environment), one
+            :class:`~flowdec.decorruptor.MultiStreamDecorruptor` (shared by every env), or one
+            plain Decorruptor (batches of one env only).
         turn_unit: the benchmark's turn unit in degrees.
         rgb_key: the batch key of the RGB frames.
         strict: raise instead of passing a row through when cleaning fails.
         channel_order: "rgb" (habitat) or "bgr".
+        batch: one batched call per batch when the decorruptor can (False: one per env).
 
     Attributes:
-        envs: one :class:`~flowdec.stream.FrameCleaner` per environment (row);
-        ``num_failures`` / ``last_error``: over all rows.
+        envs: per environment (row), what was done on its stream: its
+            :class:`~flowdec.stream.FrameCleaner`, or a :class:`~flowdec.stream.StreamCounts`
+            with a shared batching decorruptor (``decorruptor``, ``num_frames``,
+            ``num_failures``, ``last_error`` either way);
+        cleaner: the :class:`~flowdec.stream.MultiStreamCleaner` (``batched``,
+            ``batch_calls``, ``row_fallbacks``), made at the first batch;
+        ``num_failures`` / ``last_error``: over all envs.
     """
 
     def __init__(
@@ -115,6 +129,7 @@ class FlowDecObservationTransformer(torch.nn.Module):
         rgb_key: str = "rgb",
         strict: bool = False,
         channel_order: ChannelOrder = "rgb",
+        batch: bool = True,
     ):
         super().__init__()
         if not isinstance(decorruptor, Decorruptor) and not callable(decorruptor):
@@ -124,11 +139,14 @@ class FlowDecObservationTransformer(torch.nn.Module):
         self.rgb_key = rgb_key
         self.strict = bool(strict)
         self.channel_order: ChannelOrder = channel_order
+        self.batch = bool(batch)
         FrameCleaner(strict=strict, rgb_key=rgb_key, channel_order=channel_order)  # checks
-        self.envs: list[FrameCleaner] = []
+        self.cleaner: MultiStreamCleaner | None = None
+        self._rows: list[Hashable] = []  # the stream id of each row's env
+        self._next_stream = 0
         self._starts: list[bool] = []
         self._actions: dict[int, AtomicAction | None] = {}
-        self._paused: list[tuple[int, FrameCleaner, bool]] = []
+        self._paused: list[tuple[int, Hashable, bool]] = []
 
     # --- building ------------------------------------------------------------------------
 
@@ -156,6 +174,7 @@ class FlowDecObservationTransformer(torch.nn.Module):
             rgb_key=settings["rgb_key"],
             strict=settings["strict"],
             channel_order=settings["channel_order"],
+            batch=settings["batch_streams"],
         )
         if settings["follow_vector_envs"]:
             transformer.follow_vector_envs()
@@ -166,30 +185,35 @@ class FlowDecObservationTransformer(torch.nn.Module):
         return observation_space
 
     @property
+    def envs(self) -> list[FrameCleaner | StreamCounts]:
+        """Per row (environment not paused), what was done on its stream."""
+        if self.cleaner is None:
+            return []
+        return [self.cleaner.stream(s) for s in self._rows]
+
+    @property
     def num_failures(self) -> int:
-        return sum(env.num_failures for env in self.envs)
+        return 0 if self.cleaner is None else self.cleaner.num_failures
 
     @property
     def last_error(self) -> BaseException | None:
-        errors = [env.last_error for env in self.envs if env.last_error is not None]
-        return errors[-1] if errors else None
+        return None if self.cleaner is None else self.cleaner.last_error
 
     def _grow(self, n: int) -> None:
-        while len(self.envs) < n:
-            if isinstance(self._source, Decorruptor):
-                if self.envs:
-                    raise ConfigError(
-                        f"a batch of {n} environments needs a decorruptor factory, not one instance"
-                    )
-                decorruptor = self._source
-            else:
-                decorruptor = self._source()
-                if not isinstance(decorruptor, Decorruptor):
-                    raise TypeError(f"the factory returned {decorruptor!r}, not a Decorruptor")
-            self.envs.append(
-                FrameCleaner(decorruptor, strict=self.strict, channel_order=self.channel_order)
+        if self.cleaner is None:
+            self.cleaner = MultiStreamCleaner(
+                self._source, batch=self.batch, strict=self.strict, channel_order=self.channel_order
             )
-            self._starts.append(True)
+        if n > 1 and not self.cleaner.batched and isinstance(self._source, Decorruptor):
+            raise ConfigError(
+                f"a batch of {n} environments needs a decorruptor factory or a "
+                f"MultiStreamDecorruptor, not one {type(self._source).__name__} instance"
+            )
+        while len(self._rows) < n:
+            self._rows.append(self._next_stream)
+            self._next_stream += 1
+            if len(self._starts) < len(self._rows):
+                self._starts.append(True)
 
     # --- what the vector env did ---------------------------------------------------------
 
@@ -243,8 +267,8 @@ class FlowDecObservationTransformer(torch.nn.Module):
     def record_pause(self, index: int) -> None:
         """Env ``index`` was paused: later envs (and rows) shift down by one."""
         index = int(index)
-        if index < len(self.envs):
-            self._paused.append((index, self.envs.pop(index), self._starts.pop(index)))
+        if index < len(self._rows):
+            self._paused.append((index, self._rows.pop(index), self._starts.pop(index)))
         elif index < len(self._starts):
             self._starts.pop(index)
         self._actions = {
@@ -253,8 +277,8 @@ class FlowDecObservationTransformer(torch.nn.Module):
 
     def record_resume_all(self) -> None:
         """The paused envs are back at their indices (as ``VectorEnv.resume_all`` does)."""
-        for index, cleaner, start in reversed(self._paused):
-            self.envs.insert(index, cleaner)
+        for index, stream, start in reversed(self._paused):
+            self._rows.insert(index, stream)
             self._starts.insert(index, start)
         self._paused = []
 
@@ -289,7 +313,8 @@ class FlowDecObservationTransformer(torch.nn.Module):
     # --- the batch -----------------------------------------------------------------------
 
     def forward(self, observations: Mapping[str, Any]) -> Mapping[str, Any]:
-        """A new batch of the input's type with ``rgb_key`` cleaned row by row."""
+        """A new batch of the input's type with ``rgb_key`` cleaned (one batched call, or row
+        by row; see the class docstring)."""
         if self.rgb_key not in observations:
             keys = sorted(map(str, observations))
             raise FrameError(f"batch has no {self.rgb_key!r} key; keys: {keys}")
@@ -301,16 +326,12 @@ class FlowDecObservationTransformer(torch.nn.Module):
         n = frames.shape[0]
         self._grow(n)
         self._grow_flags(n)
-        out = np.empty_like(frames)
-        for i in range(n):
-            cleaner = self.envs[i]
-            if self._starts[i]:
-                self._starts[i] = False
-                cleaner.start_episode(None)
-                action = None
-            else:
-                action = self._actions.get(i)
-            out[i] = cleaner.clean_frame(frames[i], action)
+        starts = [i for i in range(n) if self._starts[i]]
+        for i in starts:
+            self._starts[i] = False
+        self.cleaner.start_episode([self._rows[i] for i in starts])
+        actions = [None if i in starts else self._actions.get(i) for i in range(n)]
+        out = self.cleaner.clean_frames(frames, actions, self._rows[:n])
         self._actions = {}
         value = torch.from_numpy(out).to(rgb.device) if is_tensor else out
         return _with_item(observations, self.rgb_key, value)
@@ -395,6 +416,7 @@ def read_settings(config: Any) -> dict[str, Any]:
     settings["decorruptor_kwargs"] = {str(k): v for k, v in (kwargs or {}).items()}
     settings["strict"] = bool(settings["strict"])
     settings["follow_vector_envs"] = bool(settings["follow_vector_envs"])
+    settings["batch_streams"] = bool(settings["batch_streams"])
     return settings
 
 
@@ -479,6 +501,7 @@ def _store_structured_config() -> type | None:
         ("channel_order", str, dataclasses.field(default="rgb")),
         ("device", str, dataclasses.field(default="")),
         ("follow_vector_envs", bool, dataclasses.field(default=True)),
+        ("batch_streams", bool, dataclasses.field(default=True)),
     ]
     node = dataclasses.make_dataclass(
         "FlowDecObsTransformConfig", fields, bases=(ObsTransformConfig,)

@@ -4,7 +4,8 @@ Public API (everything else is an implementation detail):
 
 - :class:`AtomicAction` -- simulator steps with their motion.
 - :func:`parse_action`, :class:`ParsedAction` -- LLM action text to atomic actions.
-- :class:`Decorruptor`, :class:`IdentityDecorruptor` -- the decorruptor interface.
+- :class:`Decorruptor`, :class:`IdentityDecorruptor` -- the decorruptor interface;
+  :class:`MultiStreamDecorruptor` -- one that cleans several streams in one call (FlowDec, Dec-DPM).
 - :func:`install`, :func:`observe` -- one call to put a decorruptor in an agent's observation path.
 - :class:`FlowDec`, :class:`FlowDecConfig` -- the model (``FlowDec.from_pretrained()`` loads the
   shipped default); :class:`ActionCentroids` (eq. 11); :class:`LatentCodec` (any diffusers
@@ -15,7 +16,12 @@ Public API (everything else is an implementation detail):
 """
 
 from flowdec.actions import AtomicAction
-from flowdec.decorruptor import Decorruptor, IdentityDecorruptor, check_frame
+from flowdec.decorruptor import (
+    Decorruptor,
+    IdentityDecorruptor,
+    MultiStreamDecorruptor,
+    check_frame,
+)
 from flowdec.errors import (
     ActionError,
     ActionParseError,
@@ -73,6 +79,7 @@ __all__ = [
     "FrameError",
     "IdentityDecorruptor",
     "LatentCodec",
+    "MultiStreamDecorruptor",
     "ParsedAction",
     "RegistryError",
     "check_frame",

@@ -7,16 +7,24 @@ read-only view of it (a subclass that writes into its input fails with a
 :class:`~flowdec.errors.DecorruptorError` instead of changing the agent's observation), and an
 output that shares memory with the input is copied. Every failure of ``decorrupt`` is a
 :class:`~flowdec.FlowDecError`.
+
+Several camera streams at once (a vector env's sub-envs, a habitat batch's rows, several robots):
+a :class:`MultiStreamDecorruptor` cleans one frame of each of B streams in one call,
+:meth:`~MultiStreamDecorruptor.decorrupt_batch`, with the same checks and read-only guarantee,
+keeping one episode state per stream id. A plain :class:`Decorruptor` has one state only: a caller
+with several streams gives each its own instance (:class:`flowdec.stream.MultiStreamCleaner` does
+either, whichever the decorruptor supports).
 """
 
 from __future__ import annotations
 
 import abc
+from collections.abc import Hashable, Sequence
 
 import numpy as np
 
 from flowdec.actions import AtomicAction
-from flowdec.errors import ActionError, DecorruptorError, FlowDecError, FrameError
+from flowdec.errors import ActionError, ConfigError, DecorruptorError, FlowDecError, FrameError
 from flowdec.registry import Registry
 
 #: Most pixels (H x W) a learned decorruptor (FlowDec, Dec-DPM) takes in one frame: 1024 x 1024.
@@ -112,6 +120,151 @@ class Decorruptor(abc.ABC):
     @abc.abstractmethod
     def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
         """Clean a checked frame; see :meth:`decorrupt`."""
+
+
+#: The stream id :meth:`MultiStreamDecorruptor.decorrupt` uses for its one frame.
+SINGLE_STREAM = "__single__"
+
+
+def check_batch(
+    frames: object,
+    actions: Sequence[AtomicAction | None] | None = None,
+    stream_ids: Sequence[Hashable] | None = None,
+) -> tuple[np.ndarray, list[AtomicAction | None], list[Hashable]]:
+    """Check one multi-stream batch and fill in the defaults.
+
+    Args:
+        frames: (B, H, W, 3) uint8, or a list of B HxWx3 uint8 frames of one size.
+        actions: B actions (AtomicAction or None); None: B Nones (every stream's first frame).
+        stream_ids: B distinct hashable ids; None: ``range(B)``.
+
+    Returns:
+        ``(frames (B, H, W, 3), actions, stream_ids)``; a list of frames is stacked (a copy).
+
+    Raises:
+        FrameError: not uint8 (B, H, W, 3), empty, or frames of mixed sizes (one call per size).
+        ActionError: an action is neither an AtomicAction nor None.
+        ConfigError: actions or stream ids of another length than the frames, an unhashable or
+            a repeated stream id.
+    """
+    if isinstance(frames, (list, tuple)):
+        if not frames:
+            raise FrameError("frames is empty: a batch needs at least one frame")
+        for i, f in enumerate(frames):
+            check_frame(f, f"frames[{i}]")
+        sizes = sorted({f.shape for f in frames})
+        if len(sizes) > 1:
+            raise FrameError(
+                f"all frames of a batch must share one size, got {sizes}; call once per size"
+            )
+        batch = np.stack(frames)
+    elif isinstance(frames, np.ndarray) and frames.ndim == 4:
+        if frames.shape[0] == 0:
+            raise FrameError("frames is empty: a batch needs at least one frame")
+        check_frame(frames[0], "frames[0]")  # one dtype and shape for all rows
+        batch = frames
+    else:
+        shape = getattr(frames, "shape", type(frames).__name__)
+        raise FrameError(f"frames must be (B, H, W, 3) uint8 or a list of frames, got {shape}")
+    b = batch.shape[0]
+    actions = [None] * b if actions is None else list(actions)
+    stream_ids = list(range(b)) if stream_ids is None else list(stream_ids)
+    if len(actions) != b or len(stream_ids) != b:
+        raise ConfigError(
+            f"need one action and one stream id per frame: {b} frames, {len(actions)} actions, "
+            f"{len(stream_ids)} stream ids"
+        )
+    for a in actions:
+        check_action(a)
+    for s in stream_ids:
+        try:
+            hash(s)
+        except TypeError:
+            raise ConfigError(f"stream ids must be hashable, got {s!r}") from None
+    if len(set(stream_ids)) != b:
+        repeated = sorted({repr(s) for s in stream_ids if stream_ids.count(s) > 1})
+        raise ConfigError(f"stream ids in one batch must be distinct; repeated: {repeated}")
+    return batch, actions, stream_ids
+
+
+class MultiStreamDecorruptor(Decorruptor):
+    """A decorruptor that cleans one frame of each of several streams in one call.
+
+    Each stream (a camera, an agent, a vector env's sub-env) has a hashable id and its own episode
+    state. Subclasses implement :meth:`_decorrupt_batch`, and :meth:`reset_streams` /
+    :meth:`end_stream` if they keep per-stream state, under two rules callers rely on:
+
+    - a row's result depends on its frame, action and stream's past only, never on the other
+      rows, their number or its position (within one uint8 level: float kernels differ slightly
+      between batch sizes);
+    - a call that raises leaves every stream's state as it was, so a caller may retry the rows one
+      by one (:class:`flowdec.stream.MultiStreamCleaner` does, to keep the good rows).
+
+    :meth:`decorrupt` is the batch of one frame on stream :data:`SINGLE_STREAM`.
+    """
+
+    def reset_streams(self, stream_ids: Sequence[Hashable]) -> None:  # noqa: B027 -- stateless
+        """Start a new episode on the given streams only (the others keep theirs)."""
+
+    def end_stream(self, stream_id: Hashable) -> bool:
+        """Forget a stream for good; True if it had state."""
+        return False
+
+    def decorrupt_batch(
+        self,
+        frames: np.ndarray | Sequence[np.ndarray],
+        actions: Sequence[AtomicAction | None] | None = None,
+        stream_ids: Sequence[Hashable] | None = None,
+    ) -> np.ndarray:
+        """Clean one frame of each of B streams.
+
+        Args:
+            frames: (B, H, W, 3) uint8 RGB, or a list of B HxWx3 uint8 frames of one size.
+            actions: per stream, the atomic action since its previous frame (None: the first
+                frame of an episode); default all None.
+            stream_ids: B distinct hashable stream ids; default ``range(B)``.
+
+        Returns:
+            (B, H, W, 3) uint8, never sharing memory with ``frames``.
+
+        Raises:
+            FrameError / ActionError / ConfigError: a bad batch (see :func:`check_batch`), or
+                the subclass returned frames of the wrong shape or dtype.
+            DecorruptorError: the subclass failed with anything but a FlowDecError (e.g. it
+                wrote into its read-only input); the original error is the ``__cause__``.
+        """
+        batch, actions, stream_ids = check_batch(frames, actions, stream_ids)
+        view = batch.view()
+        view.flags.writeable = False
+        try:
+            out = self._decorrupt_batch(view, actions, stream_ids)
+        except FlowDecError:
+            raise
+        except Exception as err:
+            raise DecorruptorError(
+                f"{type(self).__name__} failed on a batch of {batch.shape[0]}: "
+                f"{type(err).__name__}: {err}"
+            ) from err
+        if not isinstance(out, np.ndarray) or out.shape != batch.shape or out.dtype != np.uint8:
+            raise FrameError(
+                f"{type(self).__name__} returned {getattr(out, 'shape', type(out))} "
+                f"{getattr(out, 'dtype', '')}, expected {batch.shape} uint8"
+            )
+        if np.may_share_memory(out, batch) or not out.flags.writeable:
+            out = out.copy()
+        return out
+
+    def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
+        return self._decorrupt_batch(frame[None], [action], [SINGLE_STREAM])[0]
+
+    @abc.abstractmethod
+    def _decorrupt_batch(
+        self,
+        frames: np.ndarray,
+        actions: list[AtomicAction | None],
+        stream_ids: list[Hashable],
+    ) -> np.ndarray:
+        """Clean a checked, read-only (B, H, W, 3) uint8 batch; see :meth:`decorrupt_batch`."""
 
 
 class IdentityDecorruptor(Decorruptor):

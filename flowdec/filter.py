@@ -61,7 +61,8 @@ from flowdec.centroids import ActionCentroids
 from flowdec.config import ConfigBase, added_later, runtime
 from flowdec.decorruptor import (
     DECORRUPTORS,
-    Decorruptor,
+    SINGLE_STREAM,
+    MultiStreamDecorruptor,
     check_action,
     check_frame,
     check_frame_size,
@@ -99,7 +100,7 @@ SKIP_REASONS = {
 MIN_FRAME_SIDE = 16
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-_SINGLE_STREAM = "__single__"
+_SINGLE_STREAM = SINGLE_STREAM
 #: Most Euler steps a FlowDecConfig accepts (the paper uses 20; 1,000 already takes minutes).
 MAX_STEPS = 1000
 #: Seeds are non-negative and below 2**63 (what torch.Generator.manual_seed takes everywhere).
@@ -356,7 +357,7 @@ def fuse(
     return weight_dec * z_dec + weight_tilde * z_tilde, weight_dec, weight_tilde
 
 
-class FlowDec(Decorruptor):
+class FlowDec(MultiStreamDecorruptor):
     """The FlowDec decorruptor (see the module docstring for the algorithm).
 
     Args:
@@ -365,6 +366,9 @@ class FlowDec(Decorruptor):
             ``(z_t, t, z_cur, diff, action_ids) -> velocity``, e.g. a stub in tests).
         centroids: the action centroids (needed unless ``config.temporal_filter`` is False).
         config: inference settings.
+
+    A :class:`~flowdec.decorruptor.MultiStreamDecorruptor`: :meth:`decorrupt_batch` (or
+    :meth:`restore_batch`, with the stats) cleans one frame of each of B streams in one call.
     """
 
     name = "flowdec"
@@ -777,13 +781,14 @@ class FlowDec(Decorruptor):
         self.last_stats = stats[-1]
         return BatchResult(frames=out, latents=result.z_out, stats=stats)
 
-    def decorrupt_batch(
+    def _decorrupt_batch(
         self,
-        frames: np.ndarray | Sequence[np.ndarray],
-        actions: Sequence[AtomicAction | None],
-        stream_ids: Sequence[Hashable] | None = None,
+        frames: np.ndarray,
+        actions: list[AtomicAction | None],
+        stream_ids: list[Hashable],
     ) -> np.ndarray:
-        """Like :meth:`restore_batch` but returns only the frames (B, H, W, 3) uint8."""
+        """:meth:`decorrupt_batch` (checked by :class:`MultiStreamDecorruptor`): the frames
+        (B, H, W, 3) uint8 of :meth:`restore_batch`."""
         return self.restore_batch(frames, actions, stream_ids).frames
 
     def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:

@@ -25,20 +25,29 @@ Rules, the same for every adapter:
 Where the decorruptors live: a ``decorruptor`` is installed in a private plugin manager that holds
 only the built-in dialects and that decorruptor; a ``plugin_manager`` is used as given; with
 neither, the process's default plugin manager (:func:`flowdec.install`) is looked up at each call.
+
+Several streams at once (a habitat batch's rows, a gymnasium vector env's sub-envs): a
+:class:`MultiStreamCleaner` cleans one frame of each stream per call, with the same rules per row.
+Given a :class:`~flowdec.decorruptor.MultiStreamDecorruptor` (FlowDec, Dec-DPM) it makes ONE
+``decorrupt_batch`` call for all rows, the decorruptor keeping each stream's state by its id; if
+that call fails it retries the rows one by one, so one bad row does not cost the others. Given a
+factory of decorruptors that cannot batch, each stream gets its own instance and
+:class:`FrameCleaner`, row by row.
 """
 
 from __future__ import annotations
 
 import inspect
 import logging
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 import pluggy
 
 from flowdec.actions import AtomicAction
-from flowdec.decorruptor import Decorruptor
+from flowdec.decorruptor import Decorruptor, MultiStreamDecorruptor
 from flowdec.errors import ConfigError, FrameError
 from flowdec.plugins import (
     action_executed,
@@ -248,3 +257,259 @@ class FrameCleaner:
             f"FrameCleaner(rgb_key={self.rgb_key!r}, channel_order={self.channel_order!r}, "
             f"strict={self.strict}, frames={self.num_frames}, failures={self.num_failures})"
         )
+
+
+@dataclass(eq=False)
+class StreamCounts:
+    """What a :class:`MultiStreamCleaner` did on one stream with a shared batching decorruptor
+    (the per-stream :class:`FrameCleaner` holds the same attributes otherwise)."""
+
+    stream_id: Hashable
+    decorruptor: MultiStreamDecorruptor
+    num_frames: int = 0
+    num_failures: int = 0
+    last_error: BaseException | None = None
+
+
+class MultiStreamCleaner:
+    """Cleans one frame of each of several camera streams per call, fail-open per row.
+
+    Args:
+        decorruptor: a :class:`~flowdec.decorruptor.MultiStreamDecorruptor` shared by every
+            stream (one batched call per :meth:`clean_frames`); or a zero-argument factory of
+            decorruptors: its first product is shared the same way if it can batch, else each
+            stream gets a new one (row by row); or one plain :class:`~flowdec.Decorruptor`, for
+            one stream only.
+        batch: False makes a factory's decorruptors per stream even when they could batch.
+        strict: raise when cleaning fails instead of passing the caller's rows through.
+        channel_order: "rgb" or "bgr", as for :class:`FrameCleaner`; RGBA rows keep their alpha.
+
+    Attributes:
+        batched: whether one call cleans every row (a shared batching decorruptor).
+        batch_calls: batched ``decorrupt_batch`` calls made (failed ones included);
+        row_fallbacks: batches that failed and were retried row by row;
+        last_batch_error: the last batched call's error (None if it never failed).
+    """
+
+    def __init__(
+        self,
+        decorruptor: Decorruptor | Callable[[], Decorruptor],
+        *,
+        batch: bool = True,
+        strict: bool = False,
+        channel_order: ChannelOrder = "rgb",
+    ):
+        if not isinstance(decorruptor, Decorruptor) and not callable(decorruptor):
+            raise TypeError(f"expected a Decorruptor or a factory, got {decorruptor!r}")
+        FrameCleaner(strict=strict, channel_order=channel_order)  # checks the settings
+        self.strict = bool(strict)
+        self.channel_order: ChannelOrder = channel_order
+        self._factory: Callable[[], Decorruptor] | None = None
+        self._single: Decorruptor | None = None
+        self.shared: MultiStreamDecorruptor | None = None
+        if isinstance(decorruptor, MultiStreamDecorruptor) and batch:
+            self.shared = decorruptor
+        elif isinstance(decorruptor, Decorruptor):
+            self._single = decorruptor
+        else:
+            first = _made(decorruptor)
+            if isinstance(first, MultiStreamDecorruptor) and batch:
+                self.shared = first
+            else:
+                self._factory, self._single = decorruptor, first
+        self._streams: dict[Hashable, StreamCounts | FrameCleaner] = {}
+        self.batch_calls = 0
+        self.row_fallbacks = 0
+        self.last_batch_error: BaseException | None = None
+        self._last_error: BaseException | None = None
+        self._seed: int | None = None  # the last reset's seed, for streams made after it
+
+    @property
+    def batched(self) -> bool:
+        return self.shared is not None
+
+    @property
+    def num_frames(self) -> int:
+        return sum(s.num_frames for s in self._streams.values())
+
+    @property
+    def num_failures(self) -> int:
+        return sum(s.num_failures for s in self._streams.values())
+
+    def stream(self, stream_id: Hashable) -> StreamCounts | FrameCleaner:
+        """A stream's counts (``num_frames``, ``num_failures``, ``last_error``,
+        ``decorruptor``), made on first use: a :class:`StreamCounts` when batched, else the
+        stream's own :class:`FrameCleaner`."""
+        found = self._streams.get(stream_id)
+        if found is not None:
+            return found
+        if self.shared is not None:
+            made: StreamCounts | FrameCleaner = StreamCounts(stream_id, self.shared)
+        else:
+            if self._single is not None:
+                decorruptor, self._single = self._single, None
+            elif self._factory is not None:
+                decorruptor = _made(self._factory)
+            else:
+                raise ConfigError(
+                    "one plain Decorruptor cleans one stream only; pass a factory (one "
+                    "decorruptor per stream) or a MultiStreamDecorruptor"
+                )
+            made = FrameCleaner(decorruptor, strict=self.strict, channel_order=self.channel_order)
+        self._streams[stream_id] = made
+        return made
+
+    @property
+    def stream_ids(self) -> list[Hashable]:
+        return list(self._streams)
+
+    # --- episodes --------------------------------------------------------------------------
+
+    def start_episode(self, stream_ids: Iterable[Hashable]) -> None:
+        """The given streams start a new episode (their next frame is a first frame)."""
+        ids = list(stream_ids)
+        if not ids:
+            return
+        if self.shared is not None:
+            for s in ids:
+                self.stream(s)
+            self._guard(lambda: self.shared.reset_streams(ids), ids)
+            return
+        for s in ids:
+            self.stream(s).start_episode(None, seed=self._seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Every stream starts a new episode; ``seed`` also reseeds the decorruptors (as
+        :meth:`FrameCleaner.start_episode` does)."""
+        self._seed = seed
+        if self.shared is not None:
+            shared = self.shared
+            if seed is not None and _takes_seed(shared.reset):
+                self._guard(lambda: shared.reset(seed=int(seed)), list(self._streams))
+            else:
+                self._guard(shared.reset, list(self._streams))
+            return
+        for cleaner in self._streams.values():
+            cleaner.start_episode(None, seed=seed)
+
+    def end_stream(self, stream_id: Hashable) -> None:
+        """Forget a stream for good (its decorruptor state, and its counts)."""
+        found = self._streams.pop(stream_id, None)
+        if self.shared is not None:
+            self._guard(lambda: self.shared.end_stream(stream_id), [])
+        elif isinstance(found, FrameCleaner):
+            found.end_episode()
+
+    def _guard(self, call: Callable[[], Any], ids: Sequence[Hashable]) -> None:
+        try:
+            call()
+        except Exception as err:  # noqa: BLE001 -- fail-open by design
+            if self.strict:
+                raise
+            for s in ids:
+                self._failed(self._streams[s], err)
+
+    # --- frames ----------------------------------------------------------------------------
+
+    def clean_frames(
+        self,
+        frames: np.ndarray,
+        actions: Sequence[AtomicAction | None],
+        stream_ids: Sequence[Hashable],
+    ) -> np.ndarray:
+        """Clean row i of ``frames`` (N x H x W x 3 or 4 uint8) as the next frame of stream
+        ``stream_ids[i]``, reached by ``actions[i]`` (None: a first frame, or no single step).
+
+        Returns:
+            A new array of the input's shape and dtype; a row whose cleaning failed is a copy of
+            the caller's row (fail-open; counted on its stream). ``frames`` is not changed.
+
+        Raises:
+            FrameError: ``frames`` is not an N x H x W x C numpy array.
+            ConfigError: actions or stream ids do not match the rows, or an id repeats.
+        """
+        if not isinstance(frames, np.ndarray) or frames.ndim != 4:
+            shape = getattr(frames, "shape", type(frames).__name__)
+            raise FrameError(f"frames must be an N x H x W x C numpy array, got {shape}")
+        actions, ids = list(actions), list(stream_ids)
+        n = frames.shape[0]
+        if len(actions) != n or len(ids) != n or len(set(ids)) != n:
+            raise ConfigError(
+                f"need one action and one distinct stream id per row: {n} rows, "
+                f"{len(actions)} actions, stream ids {ids}"
+            )
+        if self.shared is None:
+            out = np.empty_like(frames)
+            for i, s in enumerate(ids):
+                cleaner = self.stream(s)
+                if not cleaner.episode_open:
+                    cleaner.start_episode(None, seed=self._seed)
+                failures = cleaner.num_failures
+                out[i] = cleaner.clean_frame(frames[i], actions[i])
+                if cleaner.num_failures != failures:
+                    self._last_error = cleaner.last_error
+            return out
+        records = [self.stream(s) for s in ids]
+        for r in records:
+            r.num_frames += 1
+        out = frames.copy()  # the caller's rows (and alpha) until a cleaned row replaces them
+        rgb = frames[..., :3] if frames.shape[-1] == 4 else frames
+        if self.channel_order == "bgr":
+            rgb = rgb[..., ::-1]
+        rgb = np.ascontiguousarray(rgb)
+        self.batch_calls += 1
+        try:
+            self._put(out, slice(None), self.shared.decorrupt_batch(rgb, actions, ids))
+            return out
+        except Exception as err:  # noqa: BLE001 -- fail-open by design
+            if self.strict:
+                raise
+            self.last_batch_error = err
+            self.row_fallbacks += 1
+            logger.warning("MultiStreamCleaner: batch failed (%r), retrying row by row", err)
+        for i, s in enumerate(ids):
+            try:
+                clean = self.shared.decorrupt_batch(rgb[i : i + 1], [actions[i]], [s])
+                self._put(out, slice(i, i + 1), clean)
+            except Exception as err:  # noqa: BLE001 -- fail-open by design
+                self._failed(records[i], err)
+                # its temporal link is broken: the stream's next frame starts anew
+                self._guard(lambda s=s: self.shared.reset_streams([s]), [])
+        return out
+
+    def _put(self, out: np.ndarray, rows: slice, clean: np.ndarray) -> None:
+        """Write cleaned RGB rows into ``out[rows]`` in the caller's layout (alpha kept)."""
+        if self.channel_order == "bgr":
+            clean = clean[..., ::-1]
+        out[rows, ..., :3] = clean
+
+    def _failed(self, record: StreamCounts | FrameCleaner, err: BaseException) -> None:
+        record.num_failures += 1
+        record.last_error = self._last_error = err
+        logger.warning(
+            "MultiStreamCleaner: passing stream %r's frame through: %r",
+            getattr(record, "stream_id", None),
+            err,
+        )
+
+    @property
+    def last_error(self) -> BaseException | None:
+        """The error of the last failed row (None if none failed)."""
+        if self._last_error is not None:
+            return self._last_error
+        errors = [s.last_error for s in self._streams.values() if s.last_error is not None]
+        return errors[-1] if errors else None
+
+    def __repr__(self) -> str:
+        mode = "batched" if self.batched else "per-stream"
+        return (
+            f"MultiStreamCleaner({mode}, streams={len(self._streams)}, "
+            f"frames={self.num_frames}, failures={self.num_failures})"
+        )
+
+
+def _made(factory: Callable[[], Decorruptor]) -> Decorruptor:
+    decorruptor = factory()
+    if not isinstance(decorruptor, Decorruptor):
+        raise TypeError(f"the factory returned {decorruptor!r}, not a Decorruptor")
+    return decorruptor

@@ -34,7 +34,7 @@ that every weight is finite.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,8 +56,8 @@ from flowdec.checkpoint import (
 )
 from flowdec.codec import LatentCodec, frames_to_tensor, tensor_to_frames
 from flowdec.config import ConfigBase
-from flowdec.decorruptor import Decorruptor, check_frame_size
-from flowdec.errors import CheckpointError, ConfigError, DecorruptorError, FrameError
+from flowdec.decorruptor import MultiStreamDecorruptor, check_frame_size
+from flowdec.errors import CheckpointError, ConfigError, DecorruptorError
 from flowdec.frozen import FrozenCodec, FrozenVelocity, freezable
 from flowdec.velocity import VelocityNet, VelocityNetConfig
 
@@ -212,11 +212,13 @@ class DPMModel(nn.Module):
         return z
 
 
-class DecDPM(Decorruptor):
+class DecDPM(MultiStreamDecorruptor):
     """Decorruptor: encode the corrupted frame, sample the clean latent with DDIM, decode.
 
-    No temporal state: every frame is restored on its own (the action is ignored);
-    ``reset(seed)`` sets the episode seed of the noise. ``frozen_graphs`` runs the codec and
+    No temporal state: every frame is restored on its own (the action and stream id are
+    ignored; a :class:`~flowdec.decorruptor.MultiStreamDecorruptor` whose
+    :meth:`decorrupt_batch` takes any batch of streams); ``reset(seed)`` sets the episode seed of
+    the noise. ``frozen_graphs`` runs the codec and
     U-Net as frozen TorchScript graphs on the CPU in
     float32, as :attr:`~flowdec.filter.FlowDecConfig.frozen_graphs` does for FlowDec (off by
     default for both, so their latencies compare). ``backend="onnxruntime"`` runs the codec
@@ -263,25 +265,25 @@ class DecDPM(Decorruptor):
             self.seed = self.model.config.replace(seed=seed).seed  # checked like the config's
 
     @torch.no_grad()
-    def decorrupt_batch(self, frames: np.ndarray) -> np.ndarray:
-        """uint8 frames (B, H, W, 3) -> restored uint8 frames (B, H, W, 3).
+    def _decorrupt_batch(
+        self,
+        frames: np.ndarray,
+        actions: list[AtomicAction | None],
+        stream_ids: list[Hashable],
+    ) -> np.ndarray:
+        """Checked uint8 frames (B, H, W, 3) -> restored uint8 frames (B, H, W, 3); see
+        :meth:`decorrupt_batch` (the actions and stream ids do not matter).
 
         Raises:
-            FrameError: not uint8 (B, H, W, 3), or more than ``MAX_FRAME_PIXELS`` per frame.
+            FrameError: more than ``MAX_FRAME_PIXELS`` per frame.
             DecorruptorError: the U-Net produced non-finite latents.
         """
-        if not isinstance(frames, np.ndarray) or frames.ndim != 4:
-            shape = getattr(frames, "shape", type(frames).__name__)
-            raise FrameError(f"frames must be (B, H, W, 3) uint8, got {shape}")
         check_frame_size(frames.shape[1], frames.shape[2])
         x = frames_to_tensor(frames).to(self.device)
         z = self.model.sample(self._codec.encode(x), seed=self.seed, net=self._velocity)
         if not bool(torch.isfinite(z).all()):
             raise DecorruptorError("the Dec-DPM U-Net produced non-finite latents")
         return tensor_to_frames(self._codec.decode(z))
-
-    def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
-        return self.decorrupt_batch(frame[None])[0]
 
     # -- checkpoints
     def save_pretrained(self, folder: str | Path) -> Path:
