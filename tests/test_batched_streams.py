@@ -441,6 +441,7 @@ def test_vector_env_disabled_autoreset_masked_reset_dicts_and_checks():
 
 def test_vector_env_rows_match_single_stream_flowdec_and_fail_open():
     """Shared FlowDec over two sub-envs = one FlowDec per sub-env (within one level)."""
+
     def big(i, n):  # 16x16 frames the tiny FlowDec takes, distinct per sub-env
         return lambda: gymnasium.wrappers.TransformObservation(
             CountingEnv(i, n), lambda o, i=i: np.repeat(np.repeat(o, 4, 0), 4, 1) + 3 * i,
