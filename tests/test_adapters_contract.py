@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from adapters.gym import FlowDecObservationWrapper
+from adapters.gym_vector import FlowDecVectorObservationWrapper
 from adapters.habitat import HabitatAgentAdapter
 from adapters.navid import NaVidAdapter
 from adapters.obs_transformer import FlowDecObservationTransformer
@@ -128,6 +129,17 @@ def run_gym(pm, strict):
     return got, wrapped
 
 
+def run_gym_vector(pm, strict):
+    # one sub-env; the wrapper owns its decorruptor (no plugin manager): take the pm's
+    decorruptor = next(p.decorruptor for p in pm.get_plugins() if hasattr(p, "decorruptor"))
+    envs = gymnasium.vector.SyncVectorEnv([FrameEnv])
+    wrapped = FlowDecVectorObservationWrapper(envs, decorruptor, turn_unit=15, strict=strict)
+    got = [wrapped.reset()[0][0]]
+    for _ in RAW[1:]:
+        got.append(wrapped.step(np.array([1]))[0][0])
+    return got, wrapped
+
+
 RUNNERS = {
     "navid": run_navid,
     "habitat": run_habitat,
@@ -135,6 +147,7 @@ RUNNERS = {
     "uninavid_benchmark": run_uninavid_benchmark,
     "obs_transformer": run_transformer,
     "gym": run_gym,
+    "gym_vector": run_gym_vector,
 }
 
 
@@ -150,7 +163,7 @@ def test_agent_sees_decorrupted_copies_and_inputs_stay_untouched(name):
     assert decorruptor.actions[0] is None and len(decorruptor.actions) == 3
     assert all(isinstance(a, AtomicAction) for a in decorruptor.actions[1:])
     assert adapter.num_failures == 0 and adapter.last_error is None
-    if name != "obs_transformer":  # the transformer uses per-env private managers
+    if name not in ("obs_transformer", "gym_vector"):  # they use per-env private managers
         assert episodes.events == ["start"]
 
 

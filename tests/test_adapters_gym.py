@@ -184,3 +184,28 @@ def test_seeded_reset_reaches_flowdec(made_env):
     made_env.reset(seed=7)
     np.testing.assert_array_equal(made_env.step(1)[0], step_a)
     assert made_env.num_failures == 0
+
+
+def test_make_vec_with_the_shipped_flowdec_is_seeded_and_matches_the_single_env(shipped_flowdec):
+    """gymnasium.make_vec: the vector wrapper cleans both sub-envs in one call; a seeded reset
+    reaches FlowDec; each row is what the single-env wrapper gives (within one uint8 level)."""
+    from adapters.gym_vector import FlowDecVectorObservationWrapper
+
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(ENV_ID, entry_point=PatternEnv)
+    envs = FlowDecVectorObservationWrapper(
+        gymnasium.make_vec(ENV_ID, num_envs=2), shipped_flowdec, turn_unit=15
+    )
+    first, _ = envs.reset(seed=5)
+    again, _ = envs.reset(seed=5)
+    np.testing.assert_array_equal(first, again)
+    stepped = envs.step(np.array([1, 2]))[0]
+    assert envs.cleaner.batched and envs.cleaner.batch_calls == 3 and envs.num_failures == 0
+    single = FlowDecObservationWrapper(gymnasium.make(ENV_ID), shipped_flowdec, turn_unit=15)
+    alone, _ = single.reset(seed=5)
+    for row in first:
+        assert np.abs(row.astype(int) - alone).max() <= 1
+    alone = single.step(1)[0]
+    assert np.abs(stepped[0].astype(int) - alone).max() <= 1
+    envs.close()
+    single.close()

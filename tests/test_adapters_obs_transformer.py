@@ -113,3 +113,33 @@ def test_from_config():
         FlowDecObservationTransformer.from_config({"turn_unit": 15, "decorrupter": "identity"})
     # the decorruptor defaults to the shipped FlowDec
     assert FlowDecObservationTransformer.from_config({"turn_unit": 15}).turn_unit == 15
+
+
+def test_from_config_shares_one_batching_decorruptor_unless_batch_streams_is_off():
+    from flowdec import MultiStreamDecorruptor
+    from flowdec.decorruptor import DECORRUPTORS
+
+    class Batching(MultiStreamDecorruptor):
+        made = 0
+
+        def __init__(self):
+            Batching.made += 1
+
+        def _decorrupt_batch(self, frames, actions, stream_ids):
+            return frames.copy()
+
+    DECORRUPTORS.register("test-batching", Batching)
+    try:
+        shared = FlowDecObservationTransformer.from_config(
+            {"decorruptor": "test-batching", "turn_unit": 15}
+        )
+        shared(batch(0, n=3))
+        assert shared.cleaner.batched and Batching.made == 1
+        assert len({id(env.decorruptor) for env in shared.envs}) == 1
+        apart = FlowDecObservationTransformer.from_config(
+            {"decorruptor": "test-batching", "turn_unit": 15, "batch_streams": False}
+        )
+        apart(batch(0, n=3))
+        assert not apart.cleaner.batched and Batching.made == 4
+    finally:
+        DECORRUPTORS.unregister("test-batching")
