@@ -433,7 +433,11 @@ class MultiStreamCleaner:
             raise FrameError(f"frames must be an N x H x W x C numpy array, got {shape}")
         actions, ids = list(actions), list(stream_ids)
         n = frames.shape[0]
-        if len(actions) != n or len(ids) != n or len(set(ids)) != n:
+        try:
+            distinct = len(set(ids))
+        except TypeError:
+            raise ConfigError(f"stream ids must be hashable, got {ids}") from None
+        if len(actions) != n or len(ids) != n or distinct != n:
             raise ConfigError(
                 f"need one action and one distinct stream id per row: {n} rows, "
                 f"{len(actions)} actions, stream ids {ids}"

@@ -241,6 +241,12 @@ def test_cleaner_keeps_good_rows_when_one_row_is_bad_and_resets_only_that_stream
     assert cleaner.num_failures == 1 and cleaner.row_fallbacks == 1 and cleaner.batch_calls == 1
     assert isinstance(cleaner.last_error, DecorruptorError)
     assert isinstance(cleaner.stream("a"), StreamCounts) and cleaner.num_frames == 3
+    with pytest.raises(ConfigError, match="distinct"):
+        cleaner.clean_frames(f[:2], [None, None], ["a", "a"])
+    with pytest.raises(ConfigError, match="hashable"):
+        cleaner.clean_frames(f[:2], [None, None], [["a"], "b"])
+    with pytest.raises(FrameError):
+        cleaner.clean_frames(f[0], [None], ["a"])
     strict = MultiStreamCleaner(BatchSpy(bad={"b"}), strict=True)
     with pytest.raises(DecorruptorError):
         strict.clean_frames(f, [None] * 3, ["a", "b", "c"])
