@@ -469,6 +469,9 @@ class MultiStreamCleaner:
             if self.strict:
                 raise
             self.last_batch_error = err
+            if n == 1:  # nothing to retry: the row itself failed
+                self._failed_row(records[0], err)
+                return out
             self.row_fallbacks += 1
             logger.warning("MultiStreamCleaner: batch failed (%r), retrying row by row", err)
         for i, s in enumerate(ids):
@@ -476,10 +479,13 @@ class MultiStreamCleaner:
                 clean = self.shared.decorrupt_batch(rgb[i : i + 1], [actions[i]], [s])
                 self._put(out, slice(i, i + 1), clean)
             except Exception as err:  # noqa: BLE001 -- fail-open by design
-                self._failed(records[i], err)
-                # its temporal link is broken: the stream's next frame starts anew
-                self._guard(lambda s=s: self.shared.reset_streams([s]), [])
+                self._failed_row(records[i], err)
         return out
+
+    def _failed_row(self, record: StreamCounts, err: BaseException) -> None:
+        """Count a row's failure; its temporal link is broken, so its stream starts anew."""
+        self._failed(record, err)
+        self._guard(lambda: self.shared.reset_streams([record.stream_id]), [])
 
     def _put(self, out: np.ndarray, rows: slice, clean: np.ndarray) -> None:
         """Write cleaned RGB rows into ``out[rows]`` in the caller's layout (alpha kept)."""

@@ -472,3 +472,12 @@ def test_vector_env_rows_match_single_stream_flowdec_and_fail_open():
     obs, _ = env.reset()
     assert np.all(obs[0] == 1) and np.all(obs[1] == 40) and env.num_failures == 1
     assert env.cleaner.stream(1).num_failures == 1 and env.cleaner.stream(0).num_failures == 0
+
+
+def test_a_failed_batch_of_one_is_not_retried():
+    spy = BatchSpy(bad={"a"})
+    cleaner = MultiStreamCleaner(spy)
+    f = scenes(1)
+    out = cleaner.clean_frames(f, [None], ["a"])
+    assert np.array_equal(out, f) and len(spy.calls) == 1 and cleaner.row_fallbacks == 0
+    assert cleaner.stream("a").num_failures == 1 and spy.resets == [["a"]]
