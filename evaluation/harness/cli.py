@@ -173,6 +173,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="replay at most the first N steps of each clean trajectory (default: all)",
     )
     parser.add_argument(
+        "--batch-streams",
+        type=positive_int,
+        default=1,
+        metavar="K",
+        help="fidelity replay: clean up to K units of one batching decorruptor arm (FlowDec, "
+        "Dec-DPM) together, one batched call per step, e.g. the corruptions of one episode; the "
+        "records are the same within one uint8 level (default 1: one unit at a time). Recorded "
+        "per invocation in OUT/fidelity/manifest.json; a resume may use another K. The "
+        "closed loop runs one unit at a time whatever K",
+    )
+    parser.add_argument(
         "--list",
         action="store_true",
         help="list the registered agents, decorruptors and corruptions",
@@ -321,6 +332,7 @@ def replay_fidelity(config: EvalConfig, out: Path, args: argparse.Namespace) -> 
         FidelityOptions(max_steps=steps),
         workers=args.workers,
         progress=not args.no_progress,
+        batch_streams=args.batch_streams,
     )
     print(
         f"flowdec eval: fidelity replay of {summary.ran} (arm, episode) pair(s) "

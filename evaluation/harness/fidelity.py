@@ -25,12 +25,29 @@ The agent must expose a decision probe: ``observe(observations)`` (append a fram
 nothing) and ``decide() -> {"action": int, "command": str, "probs": array | None,
 "action_probs": array | None}`` (``policies.lm_agent.LMNavAgent`` does).
 
+A decorruptor that fails on a frame fails open, as the closed loop's adapter does: the agent sees
+the corrupted frame, the record counts it (``decorruptor_failures``), and the decorruptor's stream
+starts anew (its temporal link is broken).
+
+**Batched streams** (``batch_streams`` K > 1, ``flowdec eval --batch-streams K``): the frames of
+every arm are known before its replay, so up to K units of one batching decorruptor arm
+(:class:`flowdec.decorruptor.MultiStreamDecorruptor`: FlowDec, Dec-DPM) are cleaned in lockstep,
+one ``decorrupt_batch`` call per step for all of them (:mod:`evaluation.harness.lockstep`), and
+then each unit's agent is replayed on its own cleaned frames, alone, as with K = 1. Units batch
+only with units of the same decorruptor seed (the same episode and base seed, e.g. the
+corruptions of one episode) unless the decorruptor takes no seed. The records are the same
+within one uint8 level of the frames; timings are each call's time split over its rows. K is a
+setting of how the replay runs, like the number of workers, not of what it measures: it is
+recorded per invocation in the manifest (``invocations[i].batch_streams``) and in each record
+(``decorruptor_batch``), and a resumed replay may use another K.
+
 Results go to ``<run>/fidelity/`` (its own ``manifest.json`` and ``results/part-*.jsonl``, one
 line per (arm, episode), resumable), beside the closed-loop run's records.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import time
@@ -44,14 +61,32 @@ import numpy as np
 from tqdm import tqdm
 
 from evaluation.harness.config import CLEAN, UNWRAPPED, EvalConfig
-from evaluation.harness.manifest import build_manifest, read_manifest, write_or_check_manifest
+from evaluation.harness.lockstep import (
+    Cleaned,
+    FrameSequence,
+    batch_key,
+    can_batch,
+    clean_in_lockstep,
+    plan_batches,
+    reset_decorruptor,
+)
+from evaluation.harness.manifest import (
+    MANIFEST,
+    build_manifest,
+    read_manifest,
+    write_or_check_manifest,
+)
 from evaluation.harness.probes import now_ms
 from evaluation.harness.results import ResultStore
-from evaluation.harness.runner import RunContext, _takes_seed, corruption_schedule
+from evaluation.harness.runner import RunContext, _takes_seed, corruption_schedule, filter_summary
 from evaluation.harness.shard import RunSummary
 from evaluation.harness.units import Unit, agent_seed, decorruptor_seed, plan_units
 from flowdec.actions import AtomicAction
+from flowdec.checkpoint import write_json
+from flowdec.decorruptor import SINGLE_STREAM, Decorruptor, MultiStreamDecorruptor
 from flowdec.errors import ConfigError, FlowDecError
+
+logger = logging.getLogger("evaluation.harness.fidelity")
 
 #: The replay's subfolder of a run folder.
 FIDELITY_DIR = "fidelity"
@@ -210,44 +245,99 @@ def _mean(values: list[float | None]) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
-def replay_arm(ctx: RunContext, unit: Unit, ref: Reference) -> dict[str, Any]:
-    """Replay ``unit``'s arm along ``ref``'s trajectory and return its record (JSON-ready)."""
+def arm_frame(ref: Reference, schedule: Any, t: int) -> np.ndarray:
+    """Frame t of an arm before its decorruptor: the clean frame, corrupted by the arm's seeded
+    draw for frame t (``schedule``; None for the clean condition)."""
+    clean = ref.rgb[t]
+    return clean if schedule is None else schedule(clean, t)
+
+
+def previous_action(ref: Reference, t: int) -> AtomicAction | None:
+    """The true atomic action that led to frame t (None for the first frame)."""
+    return ref.actions[t - 1] if t else None
+
+
+def clean_fail_open(
+    decorruptor: Decorruptor, frame: np.ndarray, action: AtomicAction | None, seed: int
+) -> tuple[np.ndarray, bool]:
+    """``(decorrupted frame, False)``, or ``(frame, True)`` when the decorruptor raised: the
+    failure is logged and the decorruptor's stream starts anew (the rule of
+    :class:`flowdec.stream.MultiStreamCleaner`, so batched and single replays agree)."""
+    try:
+        return np.asarray(decorruptor.decorrupt(frame, action)), False
+    except Exception as err:  # noqa: BLE001 -- fail-open, as the closed loop's adapter
+        logger.warning("fidelity replay: passing the corrupted frame through: %r", err)
+        try:
+            if isinstance(decorruptor, MultiStreamDecorruptor):
+                decorruptor.reset_streams([SINGLE_STREAM])
+            else:
+                reset_decorruptor(decorruptor, seed)
+        except Exception as again:  # noqa: BLE001 -- as MultiStreamCleaner's own guard
+            logger.warning("fidelity replay: restarting the stream failed too: %r", again)
+        return frame, True
+
+
+def replay_arm(
+    ctx: RunContext, unit: Unit, ref: Reference, cleaned: Cleaned | None = None
+) -> dict[str, Any]:
+    """Replay ``unit``'s arm along ``ref``'s trajectory and return its record (JSON-ready).
+
+    ``cleaned``: the unit's frames already cleaned in a batch (:mod:`evaluation.harness.
+    lockstep`); None cleans them here, one decorruptor call per step."""
     from evaluation import warp
 
     config = ctx.config
     arm = unit.arm
     agent = decision_probe(ctx.get_agent(), config.agent)
     schedule = corruption_schedule(config, unit)
+    wrapped = arm.decorruptor != UNWRAPPED
+    if cleaned is not None and (not wrapped or len(cleaned.seen) != len(ref.rgb)):
+        raise FidelityError(
+            f"{unit.key}: {len(cleaned.seen)} cleaned frames given for a "
+            f"{'wrapped' if wrapped else 'unwrapped'} arm of {len(ref.rgb)} steps"
+        )
     decorruptor = None
-    if arm.decorruptor != UNWRAPPED:
+    seed = decorruptor_seed(unit)
+    log = None
+    if wrapped and cleaned is None:
         decorruptor = ctx.get_decorruptor(arm.decorruptor)
-        seed = decorruptor_seed(unit)
-        if _takes_seed(decorruptor.reset):
-            decorruptor.reset(seed=seed)
-        else:
-            decorruptor.reset()
+        reset_decorruptor(decorruptor, seed)
+        log = getattr(decorruptor, "pop_history", None)
+        log = log if callable(log) else None
+        if log is not None:
+            log()  # what earlier units left
     if hasattr(agent, "seed") and callable(agent.seed):
         agent.seed(agent_seed(unit))
     agent.reset()
+    frame_stats: list[Any] = [] if cleaned is None else list(cleaned.stats)
+    failures = 0 if cleaned is None else cleaned.failures
+    dec_ms = 0.0 if cleaned is None else cleaned.ms_total
     agree, cmd_agree, tvs, action_tvs, kls, psnrs, warps = [], [], [], [], [], [], []
     at_decisions: list[bool] = []
-    dec_ms = agent_ms = 0.0
+    agent_ms = 0.0
     prev_seen = None
     identical = True
     warp_empty = 0
+    decided: list[int] = []
     for t, clean in enumerate(ref.rgb):
-        frame = clean if schedule is None else schedule(clean, t)
-        seen = frame
-        if decorruptor is not None:
-            start = now_ms()
-            seen = decorruptor.decorrupt(frame, ref.actions[t - 1] if t else None)
-            dec_ms += now_ms() - start
+        if cleaned is not None:
+            seen = cleaned.seen[t]
+        else:
+            seen = arm_frame(ref, schedule, t)
+            if decorruptor is not None:
+                start = now_ms()
+                seen, failed = clean_fail_open(decorruptor, seen, previous_action(ref, t), seed)
+                dec_ms += now_ms() - start
+                failures += failed
+                if log is not None:
+                    frame_stats += log()
         seen = np.asarray(seen)
         start = now_ms()
         agent.observe({"rgb": seen, "instruction": dict(ref.instruction)})
         d = agent.decide()
         agent_ms += now_ms() - start
         r = ref.decisions[t]
+        decided.append(int(d["action"]))
         agree.append(int(d["action"]) == int(r["action"]))
         cmd_agree.append(str(d["command"]) == str(r["command"]))
         if ref.decided[t]:
@@ -289,19 +379,23 @@ def replay_arm(ctx: RunContext, unit: Unit, ref: Reference) -> dict[str, Any]:
         "severity": arm.severity,
         "seed": arm.seed,
         "agent_seed": agent_seed(unit),
-        "decorruptor_seed": decorruptor_seed(unit) if decorruptor is not None else None,
+        "decorruptor_seed": seed if wrapped else None,
         "metrics": metrics,
         "steps": steps,
         "decision_points": len(at_decisions),
         "agree_steps": "".join("1" if a else "0" for a in agree),
+        "actions": decided,
         "warp_error": _mean(warps),
         "warp_pairs": len(warps),
         "warp_pairs_without_overlap": warp_empty,
         "frames": steps,
         "agent_calls": steps,
         "agent_ms_total": agent_ms,
-        "decorruptor_calls": steps if decorruptor is not None else 0,
+        "decorruptor_calls": steps if wrapped else 0,
         "decorruptor_ms_total": dec_ms,
+        "decorruptor_failures": failures,
+        "decorruptor_batch": (cleaned.batch if cleaned is not None else 1) if wrapped else None,
+        "filter": filter_summary(frame_stats),
         "reference_actions": [a.habitat_id for a in ref.actions],
         "reference_called_stop": ref.called_stop,
     }
@@ -311,6 +405,52 @@ def _with_warp(config: EvalConfig, unit: Unit) -> bool:
     return config.warp_error and (
         config.warp_episodes is None or unit.episode_index < config.warp_episodes
     )
+
+
+def check_batch_streams(batch_streams: Any) -> int:
+    """``batch_streams`` as a positive int; :class:`ConfigError` otherwise."""
+    if not isinstance(batch_streams, int) or isinstance(batch_streams, bool) or batch_streams < 1:
+        raise ConfigError(f"batch_streams must be a positive integer, got {batch_streams!r}")
+    return batch_streams
+
+
+def _batch_key(ctx: RunContext, unit: Unit) -> Any:
+    """Which batch ``unit`` may join (None: it runs alone); see :func:`lockstep.batch_key`."""
+    if unit.arm.decorruptor == UNWRAPPED:
+        return None
+    decorruptor = ctx.get_decorruptor(unit.arm.decorruptor)
+    if not can_batch(decorruptor):
+        return None
+    return batch_key(decorruptor, unit, decorruptor_seed(unit))
+
+
+def _episodes_per_window(ctx: RunContext, units: list[Unit], batch_streams: int) -> int:
+    """How many episodes' references are held at once: 1, unless a batching decorruptor without
+    seeds could fill its batches across episodes (then ``batch_streams``)."""
+    if batch_streams <= 1:
+        return 1
+    for name in dict.fromkeys(u.arm.decorruptor for u in units if u.arm.decorruptor != UNWRAPPED):
+        decorruptor = ctx.get_decorruptor(name)
+        if can_batch(decorruptor) and not _takes_seed(decorruptor.reset):
+            return batch_streams
+    return 1
+
+
+def clean_batch(ctx: RunContext, batch: list[Unit], refs: dict[int, Reference]) -> list[Cleaned]:
+    """The frames of ``batch`` (units of one batching arm and seed) cleaned in lockstep."""
+    decorruptor = ctx.get_decorruptor(batch[0].arm.decorruptor)
+    sequences = []
+    for unit in batch:
+        ref = refs[unit.episode_index]
+        schedule = corruption_schedule(ctx.config, unit)
+        sequences.append(
+            FrameSequence(
+                len(ref.rgb),
+                frame=lambda t, ref=ref, schedule=schedule: arm_frame(ref, schedule, t),
+                action=lambda t, ref=ref: previous_action(ref, t),
+            )
+        )
+    return clean_in_lockstep(decorruptor, sequences, decorruptor_seed(batch[0]))
 
 
 def replay_units(
@@ -323,9 +463,13 @@ def replay_units(
     position: int = 0,
     context: RunContext | None = None,
     episodes: list[Any] | None = None,
+    batch_streams: int = 1,
 ) -> int:
     """Worker entry point: replay the given units, one clean reference per episode, appending
-    each arm's record to ``fidelity/results/part-<part>.jsonl`` as it finishes."""
+    each arm's record to ``fidelity/results/part-<part>.jsonl`` as it finishes; with
+    ``batch_streams`` > 1, up to that many units of one batching arm are cleaned together
+    (module docstring)."""
+    batch_streams = check_batch_streams(batch_streams)
     if config.torch_threads is not None:
         import torch
 
@@ -337,31 +481,54 @@ def replay_units(
     by_episode: dict[int, list[Unit]] = {}
     for u in units:
         by_episode.setdefault(u.episode_index, []).append(u)
+    groups = list(by_episode.values())
     store = ResultStore(fidelity_dir(run_dir))
     bar = tqdm(total=len(units), desc=f"fidelity {part}", position=position, disable=not progress)
     try:
-        for group in by_episode.values():
-            ref = clean_reference(
-                ctx, group[0], any(_with_warp(config, u) for u in group), options.max_steps
-            )
-            for unit in group:
-                bar.set_postfix_str(f"{unit.arm.decorruptor}/{unit.arm.corruption}")
-                try:
-                    record = replay_arm(ctx, unit, ref)
-                except FlowDecError:
-                    raise
-                except Exception as err:
-                    raise FidelityError(
-                        f"replay of {unit.key} failed: {type(err).__name__}: {err} (finished "
-                        "replays are kept; rerun the same command to resume)"
-                    ) from err
-                store.append(record, part=part)
-                bar.update(1)
+        window = _episodes_per_window(ctx, units, batch_streams)
+        for first in range(0, len(groups), window):
+            chunk = groups[first : first + window]
+            refs = {
+                g[0].episode_index: clean_reference(
+                    ctx, g[0], any(_with_warp(config, u) for u in g), options.max_steps
+                )
+                for g in chunk
+            }
+            todo = [u for g in chunk for u in g]
+            key = (lambda u: _batch_key(ctx, u)) if batch_streams > 1 else (lambda u: None)
+            for batch in plan_batches(todo, batch_streams, key):
+                bar.set_postfix_str(
+                    f"{batch[0].arm.decorruptor}/{batch[0].arm.corruption}"
+                    + (f" +{len(batch) - 1}" if len(batch) > 1 else "")
+                )
+                for record in _replay_batch(ctx, batch, refs):
+                    store.append(record, part=part)
+                    bar.update(1)
     finally:
         bar.close()
         if context is None:
             ctx.close()
     return len(units)
+
+
+def _replay_batch(ctx: RunContext, batch: list[Unit], refs: dict[int, Reference]) -> Any:
+    """Yield the record of each unit of ``batch`` (cleaned together when it holds more
+    than one); an error that is no FlowDecError becomes a :class:`FidelityError` naming it."""
+    unit = batch[0]
+    try:
+        cleaned: list[Cleaned | None] = [None]
+        if len(batch) > 1:
+            cleaned = clean_batch(ctx, batch, refs)
+        for unit, done in zip(batch, cleaned, strict=True):
+            yield replay_arm(ctx, unit, refs[unit.episode_index], done)
+    except FlowDecError:
+        raise
+    except Exception as err:
+        what = unit.key if len(batch) == 1 else f"{unit.key} (in a batch of {len(batch)})"
+        raise FidelityError(
+            f"replay of {what} failed: {type(err).__name__}: {err} (finished replays are "
+            "kept; rerun the same command to resume)"
+        ) from err
 
 
 def shard_by_episode(units: list[Unit], workers: int) -> list[list[Unit]]:
@@ -381,9 +548,14 @@ def run_fidelity(
     workers: int = 1,
     progress: bool = True,
     context: RunContext | None = None,
+    batch_streams: int = 1,
 ) -> RunSummary:
-    """Replay (or resume) every arm and episode of ``config`` into ``run_dir/fidelity``."""
+    """Replay (or resume) every arm and episode of ``config`` into ``run_dir/fidelity``.
+
+    ``batch_streams``: clean up to this many units of one batching decorruptor arm together
+    (module docstring); recorded in the manifest's invocation, free to change on a resume."""
     options = options or FidelityOptions()
+    batch_streams = check_batch_streams(batch_streams)
     run_dir = Path(run_dir)
     folder = fidelity_dir(run_dir)
     start = time.perf_counter()
@@ -404,7 +576,9 @@ def run_fidelity(
             raise ConfigError(
                 f"{folder} was replayed with {old}, not {options.to_dict()}; use a new folder"
             )
-    write_or_check_manifest(folder, manifest, workers=workers)
+    written = write_or_check_manifest(folder, manifest, workers=workers)
+    written["invocations"][-1]["batch_streams"] = batch_streams
+    write_json(folder / MANIFEST, written, indent=1)
     finished = ResultStore(folder).finished_keys()
     todo = [u for u in units if u.key not in finished]
     tag = time.strftime("%Y%m%dT%H%M%S") + f"-{os.getpid()}"
@@ -415,7 +589,9 @@ def run_fidelity(
     elif workers <= 1:
         keys = [u.key for u in todo]
         try:
-            ran = replay_units(config, run_dir, keys, f"{tag}-0", options, progress, 0, ctx)
+            ran = replay_units(
+                config, run_dir, keys, f"{tag}-0", options, progress, 0, ctx, None, batch_streams
+            )
         finally:
             if own:
                 ctx.close()
@@ -436,6 +612,7 @@ def run_fidelity(
                     i,
                     None,
                     episodes,
+                    batch_streams,
                 )
                 for i, s in enumerate(shards)
             ]
