@@ -139,7 +139,7 @@ def config(**changes) -> EvalConfig:
     return EvalConfig(**(base | changes))
 
 
-def replay(cfg: EvalConfig, folder, k: int, spy=None) -> tuple[dict, RunContext]:
+def replay(cfg: EvalConfig, folder, k: int) -> tuple[dict, RunContext]:
     """Records by (arm, scene, episode), and the context (its decorruptors)."""
     ctx = RunContext(cfg)
     try:
