@@ -27,7 +27,9 @@ nothing) and ``decide() -> {"action": int, "command": str, "probs": array | None
 
 A decorruptor that fails on a frame fails open, as the closed loop's adapter does: the agent sees
 the corrupted frame, the record counts it (``decorruptor_failures``), and the decorruptor's stream
-starts anew (its temporal link is broken).
+starts anew (its temporal link is broken). A record also keeps the arm's decided first action per
+step (``actions``) and, for a decorruptor that logs per-frame stats (FlowDec's ``pop_history``),
+their summary (``filter``: c3 runs, fusions, mean w, as in the closed loop's records).
 
 **Batched streams** (``batch_streams`` K > 1, ``flowdec eval --batch-streams K``): the frames of
 every arm are known before its replay, so up to K units of one batching decorruptor arm
