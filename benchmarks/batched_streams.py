@@ -28,39 +28,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from latency import load_frames  # noqa: E402
+
 from adapters.obs_transformer import FlowDecObservationTransformer  # noqa: E402
 from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
-
-
-def load_pairs(data: str, n: int, corruption: str, severity: int):
-    """(previous, current, actions) of ``n`` corrupted pairs from a ``flowdec collect`` folder
-    (random frames with FORWARD_25 if ``data`` is missing)."""
-    from evaluation.corruptions import corrupt
-    from flowdec.actions import AtomicAction
-
-    if Path(data).is_dir():
-        from evaluation.collect import iter_pairs
-
-        pairs = []
-        for pair in iter_pairs(data, seed=0):
-            pairs.append(pair)
-            if len(pairs) >= n:
-                break
-        prev = np.stack([p.previous for p in pairs])
-        cur = np.stack([p.current for p in pairs])
-        acts, source = [p.action for p in pairs], f"{len(pairs)} pairs of {data}"
-    else:
-        rng = np.random.default_rng(0)
-        prev = rng.integers(0, 256, (n, 128, 128, 3), dtype=np.uint8)
-        cur = rng.integers(0, 256, (n, 128, 128, 3), dtype=np.uint8)
-        acts, source = [AtomicAction.FORWARD_25] * n, "random frames (no --data)"
-    if corruption != "clean":
-        prev = np.stack([corrupt(f, corruption, severity, seed=i) for i, f in enumerate(prev)])
-        cur = np.stack([corrupt(f, corruption, severity, seed=99 + i) for i, f in enumerate(cur)])
-    return prev, cur, acts, source
 
 
 def one_batch(transformer, prev, cur, acts) -> tuple[float, np.ndarray]:
@@ -88,7 +63,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     b = args.streams
-    prev, cur, acts, source = load_pairs(args.data, b * (args.runs + 1), args.corruption,
+    prev, cur, acts, source = load_frames(args.data, b * (args.runs + 1), args.corruption,
                                          args.severity)  # fmt: skip
 
     def factory() -> FlowDec:

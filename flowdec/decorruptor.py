@@ -19,7 +19,7 @@ either, whichever the decorruptor supports).
 from __future__ import annotations
 
 import abc
-from collections.abc import Hashable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 
 import numpy as np
 
@@ -65,6 +65,31 @@ def check_action(action: object) -> AtomicAction | None:
     return action
 
 
+def _guarded(
+    owner: object, frames: np.ndarray, where: str, call: Callable[[np.ndarray], object]
+) -> np.ndarray:
+    """``call`` on a read-only view of checked ``frames``; its output checked to have their shape
+    and dtype uint8, and copied if it shares their memory. A failure that is not a
+    :class:`~flowdec.FlowDecError` becomes a :class:`DecorruptorError` (``where`` says on what)."""
+    name = type(owner).__name__
+    view = frames.view()
+    view.flags.writeable = False
+    try:
+        out = call(view)
+    except FlowDecError:
+        raise
+    except Exception as err:
+        raise DecorruptorError(f"{name} failed{where}: {type(err).__name__}: {err}") from err
+    if not isinstance(out, np.ndarray) or out.shape != frames.shape or out.dtype != np.uint8:
+        raise FrameError(
+            f"{name} returned {getattr(out, 'shape', type(out))} "
+            f"{getattr(out, 'dtype', '')}, expected {frames.shape} uint8"
+        )
+    if np.may_share_memory(out, frames) or not out.flags.writeable:
+        out = out.copy()
+    return out
+
+
 class Decorruptor(abc.ABC):
     """Cleans each camera frame before the agent sees it.
 
@@ -98,24 +123,7 @@ class Decorruptor(abc.ABC):
         """
         check_frame(frame)
         check_action(action)
-        view = frame.view()
-        view.flags.writeable = False
-        try:
-            out = self._decorrupt(view, action)
-        except FlowDecError:
-            raise
-        except Exception as err:
-            raise DecorruptorError(
-                f"{type(self).__name__} failed: {type(err).__name__}: {err}"
-            ) from err
-        if not isinstance(out, np.ndarray) or out.shape != frame.shape or out.dtype != np.uint8:
-            raise FrameError(
-                f"{type(self).__name__} returned {getattr(out, 'shape', type(out))} "
-                f"{getattr(out, 'dtype', '')}, expected {frame.shape} uint8"
-            )
-        if np.may_share_memory(out, frame) or not out.flags.writeable:
-            out = out.copy()
-        return out
+        return _guarded(self, frame, "", lambda view: self._decorrupt(view, action))
 
     @abc.abstractmethod
     def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
@@ -234,25 +242,12 @@ class MultiStreamDecorruptor(Decorruptor):
                 wrote into its read-only input); the original error is the ``__cause__``.
         """
         batch, actions, stream_ids = check_batch(frames, actions, stream_ids)
-        view = batch.view()
-        view.flags.writeable = False
-        try:
-            out = self._decorrupt_batch(view, actions, stream_ids)
-        except FlowDecError:
-            raise
-        except Exception as err:
-            raise DecorruptorError(
-                f"{type(self).__name__} failed on a batch of {batch.shape[0]}: "
-                f"{type(err).__name__}: {err}"
-            ) from err
-        if not isinstance(out, np.ndarray) or out.shape != batch.shape or out.dtype != np.uint8:
-            raise FrameError(
-                f"{type(self).__name__} returned {getattr(out, 'shape', type(out))} "
-                f"{getattr(out, 'dtype', '')}, expected {batch.shape} uint8"
-            )
-        if np.may_share_memory(out, batch) or not out.flags.writeable:
-            out = out.copy()
-        return out
+        return _guarded(
+            self,
+            batch,
+            f" on a batch of {batch.shape[0]}",
+            lambda view: self._decorrupt_batch(view, actions, stream_ids),
+        )
 
     def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
         return self._decorrupt_batch(frame[None], [action], [SINGLE_STREAM])[0]
