@@ -18,6 +18,11 @@ corruption and severity, independent seeds) and the current frame is restored by
 - ``flowdec``: full FlowDec on a two-frame episode (previous frame first, then the current one
   with its action), so the centroid filter and c3 can act on the current frame.
 
+Start noise: every pair is an episode of its own with a noise seed of its own (``pair_seeds``),
+so each mean averages one draw per pair (a batch of streams sharing one FlowDec's episode seed
+would draw the same noise for every pair, and a figure would rest on one draw); c1 and full
+FlowDec (and Dec-DPM) use the same draw for a pair, so their difference is paired.
+
 PSNR (dB, peak 255) and SSIM (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, per channel)
 against the clean current frame, mean over pairs, each with a 95% percentile-bootstrap interval
 over pairs (``--bootstrap`` resamples, seeded), and FlowDec's paired PSNR margin over the best
@@ -130,26 +135,53 @@ def corrupt_all(frames: np.ndarray, name: str, severity: int, seed: int) -> np.n
     return np.stack([corrupt(f, name, severity, seed=seed + i) for i, f in enumerate(frames)])
 
 
-def run_flowdec(fd: FlowDec, prev: np.ndarray, cur: np.ndarray, acts, chunk: int, temporal: bool):
+def pair_seeds(ids: list[int], seed: int) -> list[int]:
+    """Start-noise seeds of pairs ``ids``: one draw per pair, so the figures average over as many
+    draws as pairs (streams of one FlowDec would otherwise share the episode seed's draw)."""
+    return [seed * 1_000_003 + i for i in ids]
+
+
+def run_flowdec(
+    fd: FlowDec, prev: np.ndarray | None, cur: np.ndarray, acts, chunk: int, temporal: bool,
+    seed: int = 0,
+):  # fmt: skip
+    """Restore each pair's current frame as the second frame of an episode of its own (the
+    previous frame first, with no action; then the current one with its action), its start noise
+    from :func:`pair_seeds`. c1 (``temporal`` False) goes through the same two frames, so that c1
+    and full FlowDec draw the same noise for a pair and differ only by the temporal path. With
+    ``prev`` None the current frames are first frames (c1 only)."""
     outs, c3, fused, ws, wts = [], 0, 0, [], []
-    fd.reset(seed=0)
+    fd.reset(seed=seed)
     for lo in range(0, len(cur), chunk):
         ids = list(range(lo, min(lo + chunk, len(cur))))
-        if temporal:
+        fd.reset_streams(ids, seeds=pair_seeds(ids, seed))
+        actions = [None] * len(ids)
+        if prev is not None:
             fd.restore_batch(prev[ids], [None] * len(ids), ids)
-            r = fd.restore_batch(cur[ids], [acts[i] for i in ids], ids)
+            actions = [acts[i] for i in ids]
+        r = fd.restore_batch(cur[ids], actions, ids)
+        if temporal:
             c3 += sum(s.c3_ran for s in r.stats)
             fused += sum(s.fused for s in r.stats)
             ws += [s.w for s in r.stats if s.w is not None]
             wts += [s.w_tilde for s in r.stats if s.w_tilde is not None]
-        else:
-            r = fd.restore_batch(cur[ids], [None] * len(ids), ids)
         outs.append(r.frames)
     w_stats = {
         "w_median": round(float(np.median(ws)), 3) if ws else None,
         "w_tilde_median": round(float(np.median(wts)), 3) if wts else None,
     }
     return np.concatenate(outs), c3, fused, w_stats
+
+
+def run_dpm(dpm, frames: np.ndarray, chunk: int, seed: int = 0) -> np.ndarray:
+    """Dec-DPM on each frame, its noise from :func:`pair_seeds` as FlowDec's."""
+    dpm.reset(seed=seed)
+    outs = []
+    for lo in range(0, len(frames), chunk):
+        ids = list(range(lo, min(lo + chunk, len(frames))))
+        dpm.reset_streams(ids, seeds=pair_seeds(ids, seed))
+        outs.append(dpm.decorrupt_batch(frames[ids], None, ids))
+    return np.concatenate(outs)
 
 
 def save_examples_png(
@@ -327,13 +359,11 @@ def main(argv=None) -> int:
         outs["nlm"] = nlm_best_frames
         outs["codec"] = codec_through_path(c1, cc, args.chunk)
         if dpm is not None:
-            outs["dec-dpm"] = np.concatenate(
-                [dpm.decorrupt_batch(cc[i : i + args.chunk]) for i in range(0, len(cc), args.chunk)]
-            )
+            outs["dec-dpm"] = run_dpm(dpm, cc, args.chunk, args.seed)
         if full.canonicaliser is not None:  # what the canonicalisation alone gives
             outs["canonical"] = full.canonicaliser(cc)[0]
-        outs["flowdec-c1"], _, _, _ = run_flowdec(c1, cp, cc, acts, args.chunk, temporal=False)
-        out_full, n3, nf, w_stats = run_flowdec(full, cp, cc, acts, args.chunk, temporal=True)
+        outs["flowdec-c1"], _, _, _ = run_flowdec(c1, cp, cc, acts, args.chunk, False, args.seed)
+        out_full, n3, nf, w_stats = run_flowdec(full, cp, cc, acts, args.chunk, True, args.seed)
         outs["flowdec"] = out_full
         psnr = {m: psnr_batch(np.asarray(o), cur) for m, o in outs.items()}
         ssim = {m: ssim_batch(np.asarray(o), cur) for m, o in outs.items()}

@@ -19,6 +19,7 @@ either, whichever the decorruptor supports).
 from __future__ import annotations
 
 import abc
+from collections import OrderedDict
 from collections.abc import Callable, Hashable, Sequence
 
 import numpy as np
@@ -26,6 +27,9 @@ import numpy as np
 from flowdec.actions import AtomicAction
 from flowdec.errors import ActionError, ConfigError, DecorruptorError, FlowDecError, FrameError
 from flowdec.registry import Registry
+
+#: Largest seed a decorruptor takes (what torch.Generator.manual_seed takes everywhere).
+MAX_SEED = 2**63 - 1
 
 #: Most pixels (H x W) a learned decorruptor (FlowDec, Dec-DPM) takes in one frame: 1024 x 1024.
 #: Their cost grows with the pixel count (a 512 x 512 frame already takes seconds on a CPU), so
@@ -209,14 +213,62 @@ class MultiStreamDecorruptor(Decorruptor):
       by one (:class:`flowdec.stream.MultiStreamCleaner` does, to keep the good rows).
 
     :meth:`decorrupt` is the batch of one frame on stream :data:`SINGLE_STREAM`.
+
+    Seeds: a decorruptor that draws noise draws it from its episode seed (``reset(seed)``), so
+    streams that share it get the same draws at the same frame index. ``reset_streams(ids,
+    seeds)`` gives streams seeds of their own (one independent draw per stream, e.g. per
+    benchmark pair or per harness episode in one batch); :meth:`stream_seed` is what subclasses
+    use. ``reset()`` forgets them (every stream back on the episode seed), and so does
+    :meth:`end_stream` for its stream; at most :attr:`max_stream_seeds` are kept (the least
+    recently set is dropped).
     """
 
-    def reset_streams(self, stream_ids: Sequence[Hashable]) -> None:  # noqa: B027 -- stateless
-        """Start a new episode on the given streams only (the others keep theirs)."""
+    #: most streams with a seed of their own kept at once
+    max_stream_seeds: int = 4096
+
+    def reset_streams(
+        self, stream_ids: Sequence[Hashable], seeds: Sequence[int] | None = None
+    ) -> None:
+        """Start a new episode on the given streams only (the others keep theirs); with
+        ``seeds`` (one int in [0, 2**63) per stream), each stream's own episode seed from now on.
+
+        Raises:
+            ConfigError: ``seeds`` of another length than ``stream_ids``, or a seed that is not
+                such an int.
+        """
+        if seeds is None:
+            return
+        ids, seeds = list(stream_ids), list(seeds)
+        if len(seeds) != len(ids):
+            raise ConfigError(f"need one seed per stream: {len(ids)} streams, {len(seeds)} seeds")
+        for seed in seeds:
+            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
+                raise ConfigError(f"stream seeds must be integers, got {seed!r}")
+            if not 0 <= int(seed) <= MAX_SEED:
+                raise ConfigError(f"stream seeds must lie in 0..2**63-1, got {seed}")
+        table = self._stream_seed_table()
+        for s, seed in zip(ids, seeds, strict=True):
+            table[s] = int(seed)
+            table.move_to_end(s)
+        while len(table) > self.max_stream_seeds:
+            table.popitem(last=False)
+
+    def stream_seed(self, stream_id: Hashable, default: int) -> int:
+        """The stream's own seed (:meth:`reset_streams`), else ``default`` (the episode seed)."""
+        return self._stream_seed_table().get(stream_id, default)
+
+    def forget_stream_seeds(self) -> None:
+        """Every stream back on the episode seed (``reset()`` calls this)."""
+        self._stream_seed_table().clear()
 
     def end_stream(self, stream_id: Hashable) -> bool:
-        """Forget a stream for good; True if it had state."""
+        """Forget a stream for good (its seed too); True if it had state."""
+        self._stream_seed_table().pop(stream_id, None)
         return False
+
+    def _stream_seed_table(self) -> OrderedDict[Hashable, int]:
+        # created on first use: subclasses need not call an __init__ of this class
+        return self.__dict__.setdefault("_stream_seeds", OrderedDict())
 
     def decorrupt_batch(
         self,

@@ -27,8 +27,9 @@ warns. Each call records a :class:`FrameStats`.
 **Start noise (the reproducibility rule).** The noise z0 of a frame is drawn from a generator of
 its own, seeded by :func:`frame_noise_seed` from two counters: the FlowDec's episode seed (the
 config's ``seed``, or the last ``reset(seed=...)``) and the frame's index in its stream's episode
-(0 for the first frame). It does not depend on the batch the frame comes in, its row, the stream
-id, or on any earlier call, so ``decorrupt_batch``'s row i equals ``decorrupt`` of the same frame
+(0 for the first frame); a stream given a seed of its own (``reset_streams(ids, seeds)``) uses
+that instead of the episode seed. It does not depend on the batch the frame comes in, its row, or
+on any earlier call, so ``decorrupt_batch``'s row i equals ``decorrupt`` of the same frame
 at the same episode index (within float kernels' batch-size differences), ``reset()`` without a
 seed replays an episode's draws, and a call that fails leaves no trace (the stream's state and
 index are only updated once a frame succeeds). c1 and c3 of one frame share its noise.
@@ -61,6 +62,7 @@ from flowdec.centroids import ActionCentroids
 from flowdec.config import ConfigBase, added_later, runtime
 from flowdec.decorruptor import (
     DECORRUPTORS,
+    MAX_SEED,
     SINGLE_STREAM,
     MultiStreamDecorruptor,
     check_action,
@@ -103,8 +105,6 @@ _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torc
 _SINGLE_STREAM = SINGLE_STREAM
 #: Most Euler steps a FlowDecConfig accepts (the paper uses 20; 1,000 already takes minutes).
 MAX_STEPS = 1000
-#: Seeds are non-negative and below 2**63 (what torch.Generator.manual_seed takes everywhere).
-MAX_SEED = 2**63 - 1
 #: Keys of ``flowdec_config.json``; the last one is optional.
 _META_REQUIRED = ("format", "format_version", "flowdec", "velocity", "codec_dir", "velocity_file")
 _META_KEYS = (*_META_REQUIRED, "has_centroids", "extra")
@@ -327,12 +327,17 @@ def frame_noise_seed(seed: int, index: int) -> int:
     return int.from_bytes(digest.digest(), "little") & MAX_SEED
 
 
-def frame_noise(seed: int, indices: Sequence[int], shape: tuple[int, ...]) -> torch.Tensor:
+def frame_noise(
+    seed: int | Sequence[int], indices: Sequence[int], shape: tuple[int, ...]
+) -> torch.Tensor:
     """Standard normal start noise (B, *shape) on the CPU, row b from ``frame_noise_seed(seed,
-    indices[b])``."""
+    indices[b])`` (``seed[b]`` where ``seed`` gives one per row)."""
+    seeds = [seed] * len(indices) if isinstance(seed, int) else list(seed)
+    if len(seeds) != len(indices):
+        raise ConfigError(f"need one seed per row: {len(indices)} rows, {len(seeds)} seeds")
     rows = [
-        torch.randn(shape, generator=torch.Generator().manual_seed(frame_noise_seed(seed, i)))
-        for i in indices
+        torch.randn(shape, generator=torch.Generator().manual_seed(frame_noise_seed(sd, i)))
+        for sd, i in zip(seeds, indices, strict=True)
     ]
     return torch.stack(rows)
 
@@ -482,17 +487,23 @@ class FlowDec(MultiStreamDecorruptor):
         if seed is not None:
             self.seed = FlowDecConfig(seed=seed).seed  # checked like the config's
         self._states.clear()
+        self.forget_stream_seeds()
         self.history.clear()
         self.last_stats = None
         self.last_batch_stats = ()
 
-    def reset_streams(self, stream_ids: Sequence[Hashable]) -> None:
-        """Start a new episode on the given streams only."""
+    def reset_streams(
+        self, stream_ids: Sequence[Hashable], seeds: Sequence[int] | None = None
+    ) -> None:
+        """Start a new episode on the given streams only; with ``seeds``, each stream's own
+        episode seed of the start noise (:class:`~flowdec.MultiStreamDecorruptor`)."""
+        super().reset_streams(stream_ids, seeds)
         for s in stream_ids:
             self._states.pop(s, None)
 
     def end_stream(self, stream_id: Hashable) -> bool:
         """Forget a stream for good (a multi-stream server's client left); True if it had state."""
+        super().end_stream(stream_id)
         return self._states.pop(stream_id, None) is not None
 
     @property
@@ -568,10 +579,19 @@ class FlowDec(MultiStreamDecorruptor):
 
         return tensor_to_frames(self._codec.decode(z.to(device=self.device, dtype=self.dtype)))
 
-    def draw_noise(self, indices: Sequence[int], shape: tuple[int, ...]) -> torch.Tensor:
+    def draw_noise(
+        self,
+        indices: Sequence[int],
+        shape: tuple[int, ...],
+        stream_ids: Sequence[Hashable] | None = None,
+    ) -> torch.Tensor:
         """Start noise (B, *shape) of frames at episode ``indices`` (module docstring's rule),
-        drawn on the CPU, on the FlowDec's device and dtype."""
-        return frame_noise(self.seed, indices, shape).to(device=self.device, dtype=self.dtype)
+        each from its stream's own seed where :meth:`reset_streams` gave one (else the episode
+        seed), drawn on the CPU, on the FlowDec's device and dtype."""
+        seeds: int | list[int] = self.seed
+        if stream_ids is not None:
+            seeds = [self.stream_seed(s, self.seed) for s in stream_ids]
+        return frame_noise(seeds, indices, shape).to(device=self.device, dtype=self.dtype)
 
     # ---- the algorithm in latent space ------------------------------------------------------
     @torch.no_grad()
@@ -621,7 +641,7 @@ class FlowDec(MultiStreamDecorruptor):
         index = [0 if first[i] else prev[i].index + 1 for i in range(b)]
 
         t0 = self._sync()
-        noise = self.draw_noise(index, tuple(z_cor.shape[1:]))
+        noise = self.draw_noise(index, tuple(z_cor.shape[1:]), stream_ids)
         ids_c1 = torch.zeros(b, dtype=torch.long, device=self.device)
         z_c1 = generate_latents(self._velocity, z_cor, None, ids_c1, noise, cfg.t_theta, cfg.steps)
         _check_finite(z_c1, "c1")

@@ -34,7 +34,7 @@ that every weight is finite.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -190,19 +190,22 @@ class DPMModel(nn.Module):
     def sample(
         self,
         z_cor: torch.Tensor,
-        seed: int | None = None,
+        seed: int | Sequence[int] | None = None,
         net: Callable[..., torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """DDIM (eta 0) from seeded noise, conditioned on z_cor (B, C, h, w); returns (B, C, h, w).
 
         Each sample's noise is drawn from its own generator seeded with ``seed`` (default the
-        config's), so a frame's result does not depend on its batch neighbours or its row (the
-        module docstring's rule). ``net`` as in :meth:`forward`.
+        config's; a sequence gives one seed per row), so a frame's result does not depend on its
+        batch neighbours or its row (the module docstring's rule). ``net`` as in :meth:`forward`.
         """
         seed = self.config.seed if seed is None else seed
+        seeds = [seed] * len(z_cor) if isinstance(seed, int) else list(seed)
+        if len(seeds) != len(z_cor):
+            raise ConfigError(f"need one seed per row: {len(z_cor)} rows, {len(seeds)} seeds")
         shape = z_cor.shape[1:]
         z = torch.stack(
-            [torch.randn(shape, generator=torch.Generator().manual_seed(seed)) for _ in z_cor]
+            [torch.randn(shape, generator=torch.Generator().manual_seed(sd)) for sd in seeds]
         ).to(z_cor)
         sched = self.sample_scheduler()
         z = z * sched.init_noise_sigma
@@ -263,6 +266,7 @@ class DecDPM(MultiStreamDecorruptor):
         """New episode; with ``seed``, the episode seed of the noise from now on."""
         if seed is not None:
             self.seed = self.model.config.replace(seed=seed).seed  # checked like the config's
+        self.forget_stream_seeds()
 
     @torch.no_grad()
     def _decorrupt_batch(
@@ -272,7 +276,8 @@ class DecDPM(MultiStreamDecorruptor):
         stream_ids: list[Hashable],
     ) -> np.ndarray:
         """Checked uint8 frames (B, H, W, 3) -> restored uint8 frames (B, H, W, 3); see
-        :meth:`decorrupt_batch` (the actions and stream ids do not matter).
+        :meth:`decorrupt_batch` (the actions do not matter; a stream id matters only where
+        :meth:`reset_streams` gave that stream a seed of its own).
 
         Raises:
             FrameError: more than ``MAX_FRAME_PIXELS`` per frame.
@@ -280,7 +285,8 @@ class DecDPM(MultiStreamDecorruptor):
         """
         check_frame_size(frames.shape[1], frames.shape[2])
         x = frames_to_tensor(frames).to(self.device)
-        z = self.model.sample(self._codec.encode(x), seed=self.seed, net=self._velocity)
+        seeds = [self.stream_seed(s, self.seed) for s in stream_ids]
+        z = self.model.sample(self._codec.encode(x), seed=seeds, net=self._velocity)
         if not bool(torch.isfinite(z).all()):
             raise DecorruptorError("the Dec-DPM U-Net produced non-finite latents")
         return tensor_to_frames(self._codec.decode(z))

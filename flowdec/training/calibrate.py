@@ -39,7 +39,8 @@ def clean_pair_distances(
     """eq. 12 distances ``w`` of ``flowdec``'s c1 outputs on up to ``max_pairs`` pairs, shape (N,).
 
     Pairs whose action is STOP are skipped (the frame does not change, so their centroid is
-    degenerate and says nothing about the threshold).
+    degenerate and says nothing about the threshold). Each pair is an episode of its own with a
+    start-noise seed of its own (its index), so the distances cover one noise draw per pair.
     """
     from flowdec.actions import AtomicAction
 
@@ -56,10 +57,11 @@ def clean_pair_distances(
         if not buf:
             return
         ids = [("calibrate", k) for k in range(len(buf))]
-        flowdec.reset_streams(ids)
+        flowdec.reset_streams(ids, seeds=[len(distances) + k for k in range(len(buf))])
         flowdec.restore_batch([p.previous for p in buf], [None] * len(buf), ids)
         result = flowdec.restore_batch([p.current for p in buf], [p.action for p in buf], ids)
-        flowdec.reset_streams(ids)
+        for stream in ids:
+            flowdec.end_stream(stream)
         for s in result.stats:
             if s.w is None:
                 raise ConfigError(f"no eq. 12 distance for stream {s.stream}: is it a first frame?")
