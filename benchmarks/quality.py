@@ -285,6 +285,9 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=None, help="Euler steps (default: the model's)")
     p.add_argument("--t-theta", type=float, default=None, help="eq. 14 start (default: model's)")
     p.add_argument(
+        "--noise-scale", type=float, default=None, help="start-noise scale (default: model's)"
+    )
+    p.add_argument(
         "--upsample", default=None, help="working-resolution return path: guided or bicubic"
     )
     p.add_argument(
@@ -312,6 +315,8 @@ def main(argv=None) -> int:
     overrides.update(backend=args.backend, decoder=args.decoder)
     if args.t_theta is not None:
         overrides["t_theta"] = args.t_theta
+    if args.noise_scale is not None:
+        overrides["noise_scale"] = args.noise_scale
     if args.upsample is not None:
         overrides["upsample"] = args.upsample
     if args.canonicalise is not None:
@@ -378,7 +383,8 @@ def main(argv=None) -> int:
     print(
         f"\nPSNR (dB) [95% bootstrap interval] on {len(cur)} pairs of {data} ({args.size}x"
         f"{args.size}), severity {args.severity}, Euler steps {full.config.steps}, t_theta "
-        f"{full.config.t_theta}, model {args.model} ({time.time() - t0:.0f} s)"
+        f"{full.config.t_theta}, noise scale {full.config.noise_scale:g}, model {args.model} "
+        f"({time.time() - t0:.0f} s)"
     )
     print(f"{'condition':<18}" + "".join(f"{m:>13}" for m in methods) + "   flowdec margin")
     for cond, row in table.items():
@@ -427,6 +433,7 @@ def main(argv=None) -> int:
                     "dpm": args.dpm,
                     "steps": full.config.steps,
                     "t_theta": full.config.t_theta,
+                    "noise_scale": full.config.noise_scale,
                     "upsample": full.resolution.mode,
                     "bootstrap": args.bootstrap,
                     "seed": args.seed,

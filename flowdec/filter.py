@@ -150,6 +150,11 @@ class FlowDecConfig(ConfigBase):
             stretched back before it is encoded (:mod:`flowdec.canonical`; its gain per frame is
             in :attr:`FrameStats.contrast_gain`). A model setting, saved with it (``train-flow
             --canonicalise`` trains on such frames); folders saved before it existed read "none".
+        noise_scale: scale of the start noise z0 in eq. 14 (a sampling temperature) in [0, 1]:
+            1 draws z0 from the standard normal as the paper does; 0 starts every frame from
+            the noise's mean, so the output no longer depends on the draw (one deterministic
+            sample, the setting with the least spread across draws). A model setting, saved
+            with it; folders saved before it existed read 1.
     """
 
     t_theta: float = 0.95
@@ -166,6 +171,7 @@ class FlowDecConfig(ConfigBase):
     backend: str = runtime("torch")
     decoder: str = runtime("full")
     canonicalise: str = added_later("none")
+    noise_scale: float = added_later(1.0)
 
     def __post_init__(self) -> None:
         from flowdec.backends import check_backend
@@ -181,6 +187,8 @@ class FlowDecConfig(ConfigBase):
             )
         if not 0.0 <= self.t_theta <= 1.0:
             raise ConfigError(f"t_theta must lie in [0, 1], got {self.t_theta}")
+        if not 0.0 <= self.noise_scale <= 1.0:
+            raise ConfigError(f"noise_scale must lie in [0, 1], got {self.noise_scale}")
         if not 1 <= self.steps <= MAX_STEPS:
             raise ConfigError(f"steps must be an integer in 1..{MAX_STEPS}, got {self.steps!r}")
         if not self.w_theta >= 0:
@@ -433,7 +441,8 @@ class FlowDec(MultiStreamDecorruptor):
         return (
             f"FlowDec(name={self.name!r}, steps={c.steps}, t_theta={c.t_theta}, "
             f"w_theta={c.w_theta:.4g}, temporal_filter={c.temporal_filter}, working_size={size}, "
-            f"upsample={c.upsample!r}, canonicalise={c.canonicalise!r}, device={c.device!r}, "
+            f"upsample={c.upsample!r}, canonicalise={c.canonicalise!r}, "
+            f"noise_scale={c.noise_scale:g}, device={c.device!r}, "
             f"dtype={c.dtype!r}, seed={c.seed})"
         )
 
@@ -587,11 +596,13 @@ class FlowDec(MultiStreamDecorruptor):
     ) -> torch.Tensor:
         """Start noise (B, *shape) of frames at episode ``indices`` (module docstring's rule),
         each from its stream's own seed where :meth:`reset_streams` gave one (else the episode
-        seed), drawn on the CPU, on the FlowDec's device and dtype."""
+        seed), drawn on the CPU and scaled by ``config.noise_scale``, on the FlowDec's device
+        and dtype."""
         seeds: int | list[int] = self.seed
         if stream_ids is not None:
             seeds = [self.stream_seed(s, self.seed) for s in stream_ids]
-        return frame_noise(seeds, indices, shape).to(device=self.device, dtype=self.dtype)
+        noise = frame_noise(seeds, indices, shape) * self.config.noise_scale
+        return noise.to(device=self.device, dtype=self.dtype)
 
     # ---- the algorithm in latent space ------------------------------------------------------
     @torch.no_grad()

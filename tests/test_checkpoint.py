@@ -304,7 +304,9 @@ def test_a_load_records_the_hash_of_every_file_it_read(saved):
 
 def test_saved_configs_leave_runtime_settings_out(saved):
     meta = json.loads((saved[0] / "flowdec_config.json").read_text())
-    model_settings = {"t_theta", "steps", "w_theta", "seed", "temporal_filter", "canonicalise"}
+    model_settings = {
+        "t_theta", "steps", "w_theta", "seed", "temporal_filter", "canonicalise", "noise_scale"
+    }  # fmt: skip
     assert set(meta["flowdec"]) == model_settings
     shipped = json.loads(
         (__import__("flowdec.filter").filter.DEFAULT_MODEL_DIR / "flowdec_config.json").read_text()

@@ -120,6 +120,10 @@ def test_a_model_setting_added_later_is_saved_and_old_files_get_its_old_behaviou
     assert FlowDecConfig.from_dict(old, saved=True).canonicalise == "none"
     with pytest.raises(ConfigError, match="missing"):  # other settings stay required
         FlowDecConfig.from_dict({k: v for k, v in old.items() if k != "w_theta"}, saved=True)
+    scaled = FlowDecConfig(noise_scale=0.0).to_dict(saved=True)
+    assert FlowDecConfig.from_dict(scaled, saved=True).noise_scale == 0.0
+    before = {k: v for k, v in scaled.items() if k != "noise_scale"}
+    assert FlowDecConfig.from_dict(before, saved=True).noise_scale == 1.0  # the paper's draw
 
 
 def test_replace_checks_again_and_nested_configs_build_from_dicts():

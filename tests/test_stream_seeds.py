@@ -74,3 +74,27 @@ def test_stream_seeds_are_checked_and_bounded():
     fd.reset_streams(list("bcd"), seeds=[1, 2, 3])
     assert fd.stream_seed("a", -1) == -1  # the least recently set was dropped
     assert [fd.stream_seed(s, -1) for s in "bcd"] == [1, 2, 3]
+
+
+def test_noise_scale_zero_makes_the_output_independent_of_the_draw():
+    frames = scenes(2, seed=5)
+    outs = []
+    for seed in (0, 1):
+        fd = tiny_flowdec()
+        fd.config = fd.config.replace(noise_scale=0.0)  # read at every draw
+        fd.reset(seed=seed)
+        outs.append(fd.decorrupt_batch(frames, None, ["a", "b"]))
+    assert levels_apart(outs[0], outs[1]) <= 1
+    drawn = [tiny_flowdec() for _ in range(2)]
+    for seed, fd in enumerate(drawn):
+        fd.reset(seed=seed)
+    assert levels_apart(drawn[0].decorrupt(frames[0]), drawn[1].decorrupt(frames[0])) > 1
+    assert "noise_scale=1" in repr(fd)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan")])
+def test_noise_scale_outside_0_1_is_refused(bad):
+    from flowdec.filter import FlowDecConfig
+
+    with pytest.raises(ConfigError, match="noise_scale"):
+        FlowDecConfig(noise_scale=bad)
