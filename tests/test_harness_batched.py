@@ -35,6 +35,7 @@ from flowdec.errors import ConfigError
 
 COUNTING = "test_harness_batched:CountingBatch"
 SEEDED = "test_harness_batched:SeededCountingBatch"
+OWN_SEEDS = "test_harness_batched:OwnSeedsCountingBatch"
 TINY_FLOWDEC = "test_batched_streams:tiny_flowdec"
 #: record fields that are timings or say how the replay ran, not what it measured
 HOW_IT_RAN = ("agent_ms_total", "decorruptor_ms_total", "decorruptor_batch")
@@ -101,6 +102,35 @@ class SeededCountingBatch(CountingBatch):
         super().reset()
 
 
+class OwnSeedsCountingBatch(CountingBatch):
+    """The same with seeds per stream (``reset_streams(ids, seeds)``, as FlowDec and Dec-DPM):
+    a row's bump is its stream's own seed, else the episode seed, as a decorruptor of its own
+    reset to that seed would give."""
+
+    name = "own-seeds-counting-batch"
+
+    def reset(self, seed: int | None = None) -> None:
+        self.seed = 0 if seed is None else seed
+        self.forget_stream_seeds()
+        super().reset()
+
+    def reset_streams(self, stream_ids, seeds=None) -> None:
+        MultiStreamDecorruptor.reset_streams(self, stream_ids, seeds)
+        super().reset_streams(stream_ids)
+
+    def end_stream(self, stream_id) -> bool:
+        MultiStreamDecorruptor.end_stream(self, stream_id)
+        return super().end_stream(stream_id)
+
+    def _decorrupt_batch(self, frames, actions, stream_ids):
+        out = []
+        for row, s in enumerate(stream_ids):  # one row at a time, each with its own seed
+            self.extra = self.stream_seed(s, self.seed) % 7
+            out.append(super()._decorrupt_batch(frames[row : row + 1], [actions[row]], [s]))
+        self.log[-len(stream_ids) :] = [("call", list(stream_ids))]
+        return np.concatenate(out)
+
+
 class StoppingProbeAgent(ProbeAgent):
     """The fidelity tests' probe agent, stopping after 4 + (the instruction's last digit) steps:
     episodes of different lengths."""
@@ -126,7 +156,7 @@ def stopping_agent(env, turn_unit: int = 15, seed: int = 0) -> StoppingProbeAgen
 def config(**changes) -> EvalConfig:
     base = dict(
         agent="test_harness_batched:stopping_agent",
-        decorruptors=("none", COUNTING, SEEDED),
+        decorruptors=("none", COUNTING, SEEDED, OWN_SEEDS),
         corruptions=("clean", "gaussian_noise", "fog", "contrast"),
         severities=(3,),
         num_episodes=3,
@@ -230,7 +260,7 @@ def test_lockstep_makes_one_call_per_step_and_sequences_of_any_length_drop_out()
         for n, f, a in zip(lengths, frames, acts, strict=True)
     ]
     dec = CountingBatch()
-    out = clean_in_lockstep(dec, sequences, seed=0)
+    out = clean_in_lockstep(dec, sequences, seeds=[0, 0, 0])
     calls = [ids for kind, ids in dec.log if kind == "call"]
     assert calls == [[0, 1, 2], [0, 1, 2], [0, 2], [0, 2], [0]]
     assert dec.counts == {}  # every stream ended after its last frame
@@ -239,9 +269,13 @@ def test_lockstep_makes_one_call_per_step_and_sequences_of_any_length_drop_out()
         want = [alone.decorrupt(frames[i][t], acts[i][t]) for t in range(n)]
         assert len(out[i].seen) == n and out[i].batch == 3 and out[i].failures == 0
         assert all(np.array_equal(a, b) for a, b in zip(out[i].seen, want, strict=True))
+    with pytest.raises(ConfigError, match="one seed per instance"):
+        clean_in_lockstep(SeededCountingBatch(), sequences, seeds=[1, 2, 1])
+    with pytest.raises(ConfigError, match="need one seed each"):
+        clean_in_lockstep(dec, sequences, seeds=[1])
     dec.config = SimpleNamespace(max_streams=2)  # FlowDec's bound on stream states
     with pytest.raises(ConfigError, match="max_streams=2"):
-        clean_in_lockstep(dec, sequences, seed=0)
+        clean_in_lockstep(dec, sequences, seeds=[0, 0, 0])
 
 
 # --- the replay ----------------------------------------------------------------------------
@@ -264,9 +298,9 @@ def test_batched_replay_gives_the_unbatched_records_with_one_call_per_step(tmp_p
     steps = {r["steps"] for r in records.values()}
     assert len(steps) > 1  # episodes of different lengths
     # the unbatched replay: one single-stream call per frame
-    for name in (COUNTING, SEEDED):
+    for name in (COUNTING, SEEDED, OWN_SEEDS):
         assert all(len(ids) == 1 for _, ids in base_ctx.decorruptors[name].log if _ == "call")
-    for name in (COUNTING, SEEDED):
+    for name in (COUNTING, SEEDED, OWN_SEEDS):
         mine = [r for r in records.values() if r["decorruptor"] == name]
         assert max(r["decorruptor_batch"] for r in mine) == k
         batches = segments(ctx.decorruptors[name].log)
@@ -282,15 +316,16 @@ def test_batched_replay_gives_the_unbatched_records_with_one_call_per_step(tmp_p
             assert len(rows) == max(lengths[-len(rows[0]) :])
         assert sorted(lengths) == sorted(r["steps"] for r in mine)
 
-    # the seeded decorruptor never batches two episodes (one seed per instance); with k = 3
-    # (4 units per episode) the seedless one fills its batches across episodes, so streams of
-    # different lengths share its calls and the shorter ones drop out
+    # the decorruptor with one seed per instance never batches two episodes; with k = 3 (4 units
+    # per episode) the seedless one and the one with seeds per stream fill their batches across
+    # episodes, so streams of different lengths share calls and the shorter ones drop out
     def lengths_in(batch: list[tuple]) -> set[int]:
         return {sum(i in ids for _, ids in batch) for i in batch[0][1]}
 
     assert all(len(lengths_in(b)) == 1 for b in segments(ctx.decorruptors[SEEDED].log))
-    mixed = [len(lengths_in(b)) > 1 for b in segments(ctx.decorruptors[COUNTING].log)]
-    assert any(mixed) == (k == 3)
+    for name in (COUNTING, OWN_SEEDS):
+        mixed = [len(lengths_in(b)) > 1 for b in segments(ctx.decorruptors[name].log)]
+        assert any(mixed) == (k == 3)
 
 
 def test_a_failing_row_fails_open_in_its_own_record_only(tmp_path):
@@ -347,9 +382,9 @@ def assert_same_measures(a: dict, b: dict, key) -> None:
 
 
 def test_flowdec_batched_replay_matches_the_unbatched_one(tmp_path, monkeypatch):
-    """A tiny random FlowDec (c3 on every later frame): K = 1, 2 and 3 (which does not divide the
-    4 units of an episode) give the same records, and the agents the same frames within one
-    uint8 level."""
+    """A tiny random FlowDec (c3 on every later frame, a seed per stream): K = 1, 2 and 3 (which
+    does not divide the 8 units, and makes batches of two episodes) give the same records, and
+    the agents the same frames within one uint8 level."""
     import torch
 
     torch.set_num_threads(1)
@@ -361,7 +396,7 @@ def test_flowdec_batched_replay_matches_the_unbatched_one(tmp_path, monkeypatch)
         runs[k], _ = replay(cfg, tmp_path / f"k{k}", k)
         seen[k] = dict(frames)
         frames.clear()
-        sizes = {1: {1}, 2: {2}, 3: {3, 1}}[k]  # 4 units per episode in batches of at most k
+        sizes = {1: {1}, 2: {2}, 3: {3, 2}}[k]  # 2 episodes x 4 units in batches of at most k
         assert {r["decorruptor_batch"] for r in runs[k].values()} == sizes
     for key, record in runs[1].items():
         assert record["filter"]["frames"] == record["steps"] and record["filter"]["c3_ran"]

@@ -35,9 +35,10 @@ their summary (``filter``: c3 runs, fusions, mean w, as in the closed loop's rec
 every arm are known before its replay, so up to K units of one batching decorruptor arm
 (:class:`flowdec.decorruptor.MultiStreamDecorruptor`: FlowDec, Dec-DPM) are cleaned in lockstep,
 one ``decorrupt_batch`` call per step for all of them (:mod:`evaluation.harness.lockstep`), and
-then each unit's agent is replayed on its own cleaned frames, alone, as with K = 1. Units batch
-only with units of the same decorruptor seed (the same episode and base seed, e.g. the
-corruptions of one episode) unless the decorruptor takes no seed. The records are the same
+then each unit's agent is replayed on its own cleaned frames, alone, as with K = 1. Each unit's
+stream keeps its own decorruptor seed (``reset_streams(ids, seeds)``), so a batch may hold units of
+several episodes (their references are held together: K episodes at most); a seeded decorruptor
+without seeds per stream batches only units of one seed (one episode). The records are the same
 within one uint8 level of the frames; timings are each call's time split over its rows. K is a
 setting of how the replay runs, like the number of workers, not of what it measures: it is
 recorded per invocation in the manifest (``invocations[i].batch_streams``) and in each record
@@ -69,6 +70,7 @@ from evaluation.harness.lockstep import (
     batch_key,
     can_batch,
     clean_in_lockstep,
+    one_seed_per_instance,
     plan_batches,
     reset_decorruptor,
 )
@@ -80,7 +82,7 @@ from evaluation.harness.manifest import (
 )
 from evaluation.harness.probes import now_ms
 from evaluation.harness.results import ResultStore
-from evaluation.harness.runner import RunContext, _takes_seed, corruption_schedule, filter_summary
+from evaluation.harness.runner import RunContext, corruption_schedule, filter_summary
 from evaluation.harness.shard import RunSummary
 from evaluation.harness.units import Unit, agent_seed, decorruptor_seed, plan_units
 from flowdec.actions import AtomicAction
@@ -427,13 +429,14 @@ def _batch_key(ctx: RunContext, unit: Unit) -> Any:
 
 
 def _episodes_per_window(ctx: RunContext, units: list[Unit], batch_streams: int) -> int:
-    """How many episodes' references are held at once: 1, unless a batching decorruptor without
-    seeds could fill its batches across episodes (then ``batch_streams``)."""
+    """How many episodes' references are held at once: 1, unless a batching decorruptor can fill
+    its batches across episodes (seeds of its own per stream, or no seed: then
+    ``batch_streams``)."""
     if batch_streams <= 1:
         return 1
     for name in dict.fromkeys(u.arm.decorruptor for u in units if u.arm.decorruptor != UNWRAPPED):
         decorruptor = ctx.get_decorruptor(name)
-        if can_batch(decorruptor) and not _takes_seed(decorruptor.reset):
+        if can_batch(decorruptor) and not one_seed_per_instance(decorruptor):
             return batch_streams
     return 1
 
@@ -452,7 +455,7 @@ def clean_batch(ctx: RunContext, batch: list[Unit], refs: dict[int, Reference]) 
                 action=lambda t, ref=ref: previous_action(ref, t),
             )
         )
-    return clean_in_lockstep(decorruptor, sequences, decorruptor_seed(batch[0]))
+    return clean_in_lockstep(decorruptor, sequences, [decorruptor_seed(u) for u in batch])
 
 
 def replay_units(

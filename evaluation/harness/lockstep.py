@@ -12,10 +12,13 @@ move between batch sizes, :class:`flowdec.decorruptor.MultiStreamDecorruptor`'s 
 
 Rules the single-unit replay follows too, so both give the same records:
 
-- **Seeds.** A seeded decorruptor (its ``reset`` takes ``seed``: FlowDec, Dec-DPM) has one seed
-  per instance, and a unit resets it with its own :func:`~evaluation.harness.units.decorruptor_seed`
-  (one per episode and base seed). Units share a batch only when their seeds agree
-  (:func:`batch_key`); a decorruptor without seeds may batch any units of its arm.
+- **Seeds.** A unit resets a seeded decorruptor (its ``reset`` takes ``seed``) with its own
+  :func:`~evaluation.harness.units.decorruptor_seed` (one per episode and base seed). In a batch,
+  each stream gets its unit's seed as a seed of its own (``reset_streams(ids, seeds)``: FlowDec,
+  Dec-DPM), which draws what the decorruptor reset to that seed would draw, so units of any
+  episodes may share a batch. A seeded decorruptor whose ``reset_streams`` takes no ``seeds`` has
+  one seed per instance: its units share a batch only when their seeds agree (:func:`batch_key`).
+  A decorruptor without seeds may batch any units of its arm.
 - **Fail-open per row.** A row whose cleaning fails shows the agent the corrupted frame, is
   counted in its unit's ``decorruptor_failures``, and its stream starts anew (the temporal link is
   broken); the other rows of the call are kept (the cleaner retries them one by one).
@@ -26,6 +29,7 @@ Rules the single-unit replay follows too, so both give the same records:
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from collections.abc import Callable, Hashable, Sequence
 from typing import Any
 
@@ -76,10 +80,25 @@ def can_batch(decorruptor: Decorruptor) -> bool:
     return isinstance(decorruptor, MultiStreamDecorruptor)
 
 
+def own_stream_seeds(decorruptor: Decorruptor) -> bool:
+    """Whether ``decorruptor``'s streams take seeds of their own (``reset_streams(ids, seeds)``)."""
+    if not can_batch(decorruptor):
+        return False
+    try:
+        return "seeds" in inspect.signature(decorruptor.reset_streams).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def one_seed_per_instance(decorruptor: Decorruptor) -> bool:
+    """A seeded decorruptor whose streams all draw from its one episode seed."""
+    return _takes_seed(decorruptor.reset) and not own_stream_seeds(decorruptor)
+
+
 def batch_key(decorruptor: Decorruptor, unit: Unit, seed: int) -> Hashable:
     """Units whose keys are equal may share a batch: the same arm, and the same seed when the
-    decorruptor's ``reset`` takes one (one seed per instance)."""
-    return (unit.arm.decorruptor, seed if _takes_seed(decorruptor.reset) else None)
+    decorruptor has one seed per instance (:func:`one_seed_per_instance`)."""
+    return (unit.arm.decorruptor, seed if one_seed_per_instance(decorruptor) else None)
 
 
 def plan_batches(
@@ -134,28 +153,42 @@ def check_batch_size(decorruptor: Decorruptor, size: int) -> None:
 
 
 def clean_in_lockstep(
-    decorruptor: MultiStreamDecorruptor, sequences: Sequence[FrameSequence], seed: int
+    decorruptor: MultiStreamDecorruptor,
+    sequences: Sequence[FrameSequence],
+    seeds: Sequence[int],
 ) -> list[Cleaned]:
     """Clean ``sequences`` together, one batched call per step for every sequence still running.
 
-    The decorruptor is reset (reseeded with ``seed`` when it takes one) and sequence i is stream
-    i; a stream ends (``end_stream``) after its last frame, so shorter sequences drop out of later
-    calls. Failed rows fail open (module docstring).
+    The decorruptor is reset and sequence i is stream i, seeded with ``seeds[i]`` (module
+    docstring); a stream ends (``end_stream``) after its last frame, so shorter sequences drop out
+    of later calls. Failed rows fail open (module docstring).
 
     Returns:
         One :class:`Cleaned` per sequence, in order.
+
+    Raises:
+        ConfigError: more sequences than the decorruptor keeps streams, a seed per sequence
+            missing, or different seeds for a decorruptor with one seed per instance.
     """
     from flowdec.stream import MultiStreamCleaner
 
     n = len(sequences)
     check_batch_size(decorruptor, n)
-    reset_decorruptor(decorruptor, seed)
+    seeds = [int(s) for s in seeds]
+    if len(seeds) != n or (one_seed_per_instance(decorruptor) and len(set(seeds)) > 1):
+        raise ConfigError(
+            f"{n} sequences with seeds {seeds}: need one seed each, all equal for a "
+            "decorruptor with one seed per instance"
+        )
+    reset_decorruptor(decorruptor, seeds[0] if seeds else 0)
     log = getattr(decorruptor, "pop_history", None)
     if callable(log):
         log()  # what earlier batches left
     cleaner = MultiStreamCleaner(decorruptor)
     ids = list(range(n))
     cleaner.start_episode(ids)
+    if _takes_seed(decorruptor.reset) and own_stream_seeds(decorruptor):
+        decorruptor.reset_streams(ids, seeds=seeds)
     out = [Cleaned(batch=n) for _ in sequences]
     for t in range(max((s.length for s in sequences), default=0)):
         rows = [i for i in ids if t < sequences[i].length]
