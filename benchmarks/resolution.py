@@ -73,12 +73,15 @@ def restore_c1(fd: FlowDec, frames: np.ndarray, native: bool) -> tuple[np.ndarra
 
 
 def c3_share(fd: FlowDec, prev: np.ndarray, cur: np.ndarray, acts) -> float:
-    """Share of two-frame episodes whose second frame goes to the c3 pass."""
+    """Share of two-frame episodes whose second frame goes to the c3 pass; each pair is a stream
+    with a start-noise seed of its own (one draw per pair, as ``benchmarks/quality.py``)."""
     fd.reset(seed=0)
     sent = 0
     for i in range(len(cur)):
+        fd.reset_streams([i], seeds=[i])
         fd.restore_batch(prev[i : i + 1], [None], [i])
         r = fd.restore_batch(cur[i : i + 1], [acts[i]], [i])
+        fd.end_stream(i)
         sent += int(r.stats[0].c3_ran)
     return sent / len(cur)
 

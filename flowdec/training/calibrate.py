@@ -156,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
     )
     record = calibration_record(distances, args.quantile, ",".join(args.data))
     record["steps"] = flowdec.config.steps
+    record["noise_scale"] = flowdec.config.noise_scale
     record["seed"] = args.seed
     if args.write:
         write_calibration(args.model, record)
