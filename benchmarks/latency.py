@@ -1,9 +1,9 @@
 """Latency of FlowDec, Dec-DPM and NLM per backend, in one interleaved run, with FLOP rates.
 
 Every case below is timed once per round, all cases in one round (reversed every other round),
-so that a change in the machine's load hits every case alike; the table gives the median over
-``--runs`` rounds (``--large-runs`` for frames above 256x256) after one untimed round (which also
-exports the ONNX graphs on first use). Cases, per frame size and backend:
+so that a change in the machine's load hits every case alike; the table gives the median (and
+the mean) over ``--runs`` rounds (``--large-runs`` for frames above 256x256) after one untimed
+round (which also exports the ONNX graphs on first use). Cases, per frame size and backend:
 
 - ``encode`` / ``decode`` / ``light decode``: the codec alone (the light decoder when the codec
   folder has one); ``unet``: one velocity-network evaluation;
@@ -407,6 +407,9 @@ def main(argv=None) -> int:
                 "backend": c.backend,
                 "ms_per_call": round(ms, 2),
                 "ms_per_frame": round(ms / c.frames, 2),
+                # the mean counts the rounds whose frame went to the c3 pass, which the median
+                # of ``full`` hides when that share is small
+                "ms_per_frame_mean": round(statistics.mean(c.times) / c.frames, 2),
                 "streams": c.frames,
                 "fps_per_stream": round(1e3 / ms, 2),
                 "runs": len(c.times),
@@ -419,7 +422,7 @@ def main(argv=None) -> int:
             }
             rows.append(row)
     head = (
-        f"{'size':>7} {'case':<15} {'backend':<18} {'ms/call':>8} {'ms/frame':>8} "
+        f"{'size':>7} {'case':<15} {'backend':<18} {'ms/call':>8} {'ms/frame':>8} {'mean':>7} "
         f"{'fps/strm':>8} {'GFLOP':>6} {'GFLOP/s':>7} {'%mm':>5} {'/eager':>6} {'/nlm':>5} c3"
     )
     print(head)
@@ -431,7 +434,8 @@ def main(argv=None) -> int:
         c3 = "" if r["c3_share"] is None else f"{r['c3_share']:.2f}"
         print(
             f"{r['size']:>7} {r['case']:<15} {r['backend']:<18} {r['ms_per_call']:8.1f} "
-            f"{r['ms_per_frame']:8.1f} {r['fps_per_stream']:8.2f} {gf:>6} {gs:>7} {fr:>5} "
+            f"{r['ms_per_frame']:8.1f} {r['ms_per_frame_mean']:7.1f} {r['fps_per_stream']:8.2f} "
+            f"{gf:>6} {gs:>7} {fr:>5} "
             f"{ve:>6} {r['vs_nlm']:5.2f} {c3}"
         )
     print(
