@@ -56,6 +56,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from flowdec.decorruptor import independent_seeds  # noqa: E402
 from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
 
 
@@ -138,7 +139,7 @@ def corrupt_all(frames: np.ndarray, name: str, severity: int, seed: int) -> np.n
 def pair_seeds(ids: list[int], seed: int) -> list[int]:
     """Start-noise seeds of pairs ``ids``: one draw per pair, so the figures average over as many
     draws as pairs (streams of one FlowDec would otherwise share the episode seed's draw)."""
-    return [seed * 1_000_003 + i for i in ids]
+    return independent_seeds(seed, ids)
 
 
 def run_flowdec(

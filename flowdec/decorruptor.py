@@ -31,6 +31,14 @@ from flowdec.registry import Registry
 #: Largest seed a decorruptor takes (what torch.Generator.manual_seed takes everywhere).
 MAX_SEED = 2**63 - 1
 
+
+def independent_seeds(base_seed: int, indices: Sequence[int]) -> list[int]:
+    """One stream seed per index (for ``reset_streams(ids, seeds)``), derived from ``base_seed``:
+    streams run as independent episodes (benchmark pairs, calibration pairs) each get a draw of
+    their own, and another ``base_seed`` gives other draws."""
+    return [(int(base_seed) * 1_000_003 + int(i)) & MAX_SEED for i in indices]
+
+
 #: Most pixels (H x W) a learned decorruptor (FlowDec, Dec-DPM) takes in one frame: 1024 x 1024.
 #: Their cost grows with the pixel count (a 512 x 512 frame already takes seconds on a CPU), so
 #: bigger frames are a :class:`FrameError` (resize them first), not a call that runs for minutes.

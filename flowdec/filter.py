@@ -102,7 +102,6 @@ SKIP_REASONS = {
 MIN_FRAME_SIDE = 16
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-_SINGLE_STREAM = SINGLE_STREAM
 #: Most Euler steps a FlowDecConfig accepts (the paper uses 20; 1,000 already takes minutes).
 MAX_STEPS = 1000
 #: Keys of ``flowdec_config.json``; the last one is optional.
@@ -520,7 +519,7 @@ class FlowDec(MultiStreamDecorruptor):
         """Streams that currently keep an episode state (at most ``config.max_streams``)."""
         return len(self._states)
 
-    def state(self, stream_id: Hashable = _SINGLE_STREAM) -> StreamState | None:
+    def state(self, stream_id: Hashable = SINGLE_STREAM) -> StreamState | None:
         """The episode state of a stream (None before its first frame)."""
         return self._states.get(stream_id)
 
@@ -821,9 +820,6 @@ class FlowDec(MultiStreamDecorruptor):
         """:meth:`decorrupt_batch` (checked by :class:`MultiStreamDecorruptor`): the frames
         (B, H, W, 3) uint8 of :meth:`restore_batch`."""
         return self.restore_batch(frames, actions, stream_ids).frames
-
-    def _decorrupt(self, frame: np.ndarray, action: AtomicAction | None) -> np.ndarray:
-        return self.restore_batch(frame[None], [action], [_SINGLE_STREAM]).frames[0]
 
     def pop_history(self) -> list[FrameStats]:
         """Return and clear the recorded per-frame stats."""

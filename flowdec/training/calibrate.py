@@ -40,9 +40,11 @@ def clean_pair_distances(
 
     Pairs whose action is STOP are skipped (the frame does not change, so their centroid is
     degenerate and says nothing about the threshold). Each pair is an episode of its own with a
-    start-noise seed of its own (its index), so the distances cover one noise draw per pair.
+    start-noise seed of its own (from its index and ``flowdec``'s episode seed), so the distances
+    cover one noise draw per pair.
     """
     from flowdec.actions import AtomicAction
+    from flowdec.decorruptor import independent_seeds
 
     if not flowdec.config.temporal_filter or flowdec.centroids is None:
         raise ConfigError(
@@ -57,7 +59,9 @@ def clean_pair_distances(
         if not buf:
             return
         ids = [("calibrate", k) for k in range(len(buf))]
-        flowdec.reset_streams(ids, seeds=[len(distances) + k for k in range(len(buf))])
+        first = len(distances)
+        seeds = independent_seeds(flowdec.seed, range(first, first + len(buf)))
+        flowdec.reset_streams(ids, seeds=seeds)
         flowdec.restore_batch([p.previous for p in buf], [None] * len(buf), ids)
         result = flowdec.restore_batch([p.current for p in buf], [p.action for p in buf], ids)
         for stream in ids:
