@@ -85,6 +85,10 @@ class FamilyCorruptionConfig:
     snow_radius: tuple[float, float] = (0.4, 3.0)
     snow_streak: tuple[float, float] = (0.0, 18.0)
     snow_veil: tuple[float, float] = (0.0, 0.45)
+    #: share of each pixel's colour replaced by its luma under the veil (0: colours kept)
+    snow_desaturation: tuple[float, float] = (0.4, 0.4)
+    #: exposure gain on the whitened frame (the camera exposing for the bright scene; 1: none)
+    snow_gain: tuple[float, float] = (1.0, 1.0)
     # photometric
     contrast_factor: tuple[float, float] = (0.04, 0.9)
     exposure_stops: tuple[float, float] = (-3.5, 1.6)
@@ -115,6 +119,8 @@ class FamilyCorruptionConfig:
             "snow_radius",
             "snow_streak",
             "snow_veil",
+            "snow_desaturation",
+            "snow_gain",
             "contrast_factor",
             "gamma",
             "photons",
@@ -129,6 +135,10 @@ class FamilyCorruptionConfig:
         lo, hi = self.exposure_stops
         if lo > hi:
             raise ConfigError("exposure_stops must be (low, high) with low <= high")
+        if self.snow_desaturation[1] > 1.0:
+            raise ConfigError("snow_desaturation must lie in [0, 1]")
+        if self.snow_gain[0] < 1.0:
+            raise ConfigError("snow_gain must be >= 1 (a gain below 1 is the photometric branch)")
         if not 1 <= self.jpeg_quality[0] <= self.jpeg_quality[1] <= 100:
             raise ConfigError("jpeg_quality must lie in [1, 100]")
 
@@ -240,9 +250,11 @@ class FamilyCorruptor(PairCorruptorBase):
         length = _uniform(gen, n, *c.snow_streak) * s
         layer = _motion_blur(layer, length, angle, peak_preserving=True).clamp(0, 1)
         veil = _uniform(gen, n, *c.snow_veil).to(x).view(n, 1, 1, 1, 1)
+        desat = _uniform_or_constant(gen, n, c.snow_desaturation).to(x).view(n, 1, 1, 1, 1)
+        gain = _uniform_or_constant(gen, n, c.snow_gain).to(x).view(n, 1, 1, 1, 1)
         g = _luma(x.flatten(0, 1)).view(n, p, 1, h, w)
-        whitened = (x * 0.6 + 0.4 * g) * (1 - veil) + veil * (0.55 + 0.45 * g)
-        whitened = torch.where(veil > 0, whitened, x)
+        whitened = (x * (1 - desat) + desat * g) * (1 - veil) + veil * (0.55 + 0.45 * g)
+        whitened = torch.where(veil > 0, (whitened * gain).clamp(0, 1), x)
         lay = layer[:, None]
         return 1 - (1 - whitened) * (1 - lay)
 
@@ -361,6 +373,15 @@ class FamilyCorruptor(PairCorruptorBase):
 def _uniform(gen: torch.Generator, n: int, lo: float, hi: float) -> torch.Tensor:
     """(n,) float64 uniform draws in [lo, hi] on the CPU generator."""
     return torch.rand(n, generator=gen, dtype=torch.float64) * (hi - lo) + lo
+
+
+def _uniform_or_constant(gen: torch.Generator, n: int, bounds: tuple[float, float]) -> torch.Tensor:
+    """(n,) draws in ``bounds``; a degenerate range draws nothing (older configs keep their
+    random stream, so their training pools are reproduced draw for draw)."""
+    lo, hi = bounds
+    if lo == hi:
+        return torch.full((n,), float(lo), dtype=torch.float64)
+    return _uniform(gen, n, lo, hi)
 
 
 def _value_noise(

@@ -13,7 +13,7 @@ import torch
 from flowdec.augment import CorruptionConfig
 from flowdec.augment_family import FAMILY_BRANCHES, FamilyCorruptionConfig, FamilyCorruptor
 from flowdec.errors import ConfigError, FrameError
-from flowdec.training.protocols import PROTOCOLS, make_corruptor
+from flowdec.training.protocols import PROTOCOLS, make_corruptor, parse_family_settings
 
 SIZE = 32
 ROOT = Path(__file__).resolve().parents[1]
@@ -90,6 +90,76 @@ def test_snow_only_brightens():
     y = _only("snow", p_compound=0.0).corrupt(x, torch.Generator().manual_seed(2))
     assert float((y - x).min()) > -0.35  # the whitening veil greys bright colours a little
     assert float((y - x).mean()) > 0.02
+
+
+def _saturation(x: torch.Tensor) -> float:
+    return float((x.amax(dim=1) - x.amin(dim=1)).mean())
+
+
+def test_snow_gain_brightens_and_desaturation_greys():
+    x = _frames(6, b=16)
+    veil = {"snow_veil": (0.5, 0.5), "snow_density": (0.0, 0.0), "p_compound": 0.0}
+
+    def run(**extra) -> torch.Tensor:
+        return _only("snow", **veil, **extra).corrupt(x, torch.Generator().manual_seed(3))
+
+    plain = run(snow_gain=(1.0, 1.0), snow_desaturation=(0.0, 0.0))
+    assert (
+        float(run(snow_gain=(1.4, 1.4), snow_desaturation=(0.0, 0.0)).mean())
+        > float(plain.mean()) + 0.05
+    )
+    assert _saturation(run(snow_gain=(1.0, 1.0), snow_desaturation=(0.8, 0.8))) < 0.5 * (
+        _saturation(plain)
+    )
+
+
+def test_a_fixed_snow_setting_keeps_the_random_stream():
+    """A degenerate range draws nothing: the default snow (colour share 0.4, no gain) is the same
+    draw for draw as before the settings existed, and drawing a range does change it."""
+    x = _frames(6, b=8)
+    fixed = _only("snow", p_compound=0.0, snow_gain=(1.2, 1.2))
+    ranged = _only("snow", p_compound=0.0, snow_gain=(1.2, 1.3))
+    g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
+    fixed.corrupt(x, g1)
+    ranged.corrupt(x, g2)
+    assert int(torch.randint(1 << 30, (1,), generator=g1)) != int(
+        torch.randint(1 << 30, (1,), generator=g2)
+    )
+    g3 = torch.Generator().manual_seed(4)
+    _only("snow", p_compound=0.0).corrupt(x, g3)
+    g4 = torch.Generator().manual_seed(4)
+    fixed.corrupt(x, g4)
+    assert int(torch.randint(1 << 30, (1,), generator=g3)) == int(
+        torch.randint(1 << 30, (1,), generator=g4)
+    )
+
+
+def test_family_settings_parse_and_reach_the_description():
+    settings = parse_family_settings(["p_snow=0.2", "p_held_out=0.13", "snow_veil=0,0.8"])
+    assert settings == {"p_snow": 0.2, "p_held_out": 0.13, "snow_veil": (0.0, 0.8)}
+    assert parse_family_settings(["jpeg_quality=10,50"]) == {"jpeg_quality": (10, 50)}
+    _, description = make_corruptor(
+        "family-aware", held_out=CorruptionConfig(num_fractals=2), family=settings
+    )
+    assert description["config"]["p_snow"] == 0.2
+    assert tuple(description["config"]["snow_veil"]) == (0.0, 0.8)
+    for bad, match in (
+        (["nope=1"], "unknown family setting"),
+        (["p_snow"], "KEY=VALUE"),
+        (["snow_veil=0.5"], "takes 2"),
+        (["p_snow=lots"], "is not float"),
+        (["held_out=1"], "unknown family setting"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            parse_family_settings(bad)
+    with pytest.raises(ConfigError, match="sum to 1"):
+        make_corruptor("family-aware", family={"p_snow": 0.5})
+    with pytest.raises(ConfigError, match="need the family-aware protocol"):
+        make_corruptor("held-out", family={"p_snow": 0.2})
+    with pytest.raises(ConfigError, match="snow_gain"):
+        FamilyCorruptionConfig(snow_gain=(0.5, 1.0))
+    with pytest.raises(ConfigError, match="snow_desaturation"):
+        FamilyCorruptionConfig(snow_desaturation=(0.0, 1.5))
 
 
 def test_corruptions_scale_with_the_frame_size():

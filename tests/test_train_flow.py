@@ -207,6 +207,12 @@ def test_cli_arguments_parse(tmp_path, monkeypatch):
         ["train-flow", "--data", "d", "--out", "o", "--fractal-kinds", "ifs", "julia"]
     )
     assert args.fractal_kinds == ["ifs", "julia"]
+    assert args.family_set == []
+    args = build_parser("train-flow").parse_args(
+        ["train-flow", "--data", "d", "--out", "o", "--protocol", "family-aware"]
+        + ["--family-set", "p_snow=0.2", "--family-set", "snow_veil=0,0.8"]
+    )
+    assert args.family_set == ["p_snow=0.2", "snow_veil=0,0.8"]
     args = build_parser("centroids").parse_args(["centroids", "--model", "m", "--data", "d"])
     assert args.model == "m" and args.merge == []
 

@@ -13,6 +13,7 @@ Neither protocol imports ``evaluation.corruptions`` or ``imagecorruptions``
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import torch
@@ -28,8 +29,46 @@ PROTOCOLS: tuple[str, ...] = ("held-out", "family-aware")
 PairCorruptor = Callable[[torch.Tensor, torch.Tensor, torch.Generator], tuple]
 
 
+def parse_family_settings(items: list[str] | None) -> dict:
+    """``["p_snow=0.2", "snow_veil=0,0.8"]`` -> ``{"p_snow": 0.2, "snow_veil": (0.0, 0.8)}``.
+
+    Keys are fields of :class:`FamilyCorruptionConfig` (not ``held_out``); a field holding a
+    (low, high) range takes two comma-separated numbers, any other a single number. The values
+    themselves are checked when the config is built.
+    """
+    fields = {f.name: f for f in dataclasses.fields(FamilyCorruptionConfig) if f.name != "held_out"}
+    defaults = FamilyCorruptionConfig()
+    out: dict = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not text.strip():
+            raise ConfigError(f"family setting {item!r} is not KEY=VALUE")
+        if key not in fields:
+            raise ConfigError(f"unknown family setting {key!r}; known: {sorted(fields)}")
+        default = getattr(defaults, key)
+        kind = (
+            int
+            if isinstance(default, int)
+            or (isinstance(default, tuple) and isinstance(default[0], int))
+            else float
+        )
+        try:
+            numbers = tuple(kind(v) for v in text.split(","))
+        except ValueError:
+            raise ConfigError(f"family setting {key}: {text!r} is not {kind.__name__}") from None
+        want = len(default) if isinstance(default, tuple) else 1
+        if len(numbers) != want:
+            raise ConfigError(f"family setting {key} takes {want} number(s), got {text!r}")
+        out[key] = numbers if isinstance(default, tuple) else numbers[0]
+    return out
+
+
 def make_corruptor(
-    protocol: str, seed: int = 0, held_out: CorruptionConfig | None = None
+    protocol: str,
+    seed: int = 0,
+    held_out: CorruptionConfig | None = None,
+    family: dict | None = None,
 ) -> tuple[PairCorruptor, dict]:
     """The pair corruptor of ``protocol`` and a JSON description of it (for model cards).
 
@@ -37,8 +76,12 @@ def make_corruptor(
         protocol: one of :data:`PROTOCOLS`.
         seed: seed of the fractal bank (PixMix's mixing pictures).
         held_out: settings of the held-out recipe (its defaults when None).
+        family: fields of :class:`FamilyCorruptionConfig` that differ from its defaults
+            (family-aware only; see :func:`parse_family_settings`).
     """
     held_out = held_out or CorruptionConfig()
+    if family and protocol != "family-aware":
+        raise ConfigError(f"family settings {sorted(family)} need the family-aware protocol")
     if protocol == "held-out":
         corruptor = TrainingCorruptor(held_out, seed=seed)
         description = {
@@ -47,7 +90,7 @@ def make_corruptor(
             "config": held_out.to_dict(),
         }
     elif protocol == "family-aware":
-        config = FamilyCorruptionConfig(held_out=held_out)
+        config = FamilyCorruptionConfig(held_out=held_out, **(family or {}))
         corruptor = FamilyCorruptor(config, seed=seed)
         description = {
             "protocol": protocol,

@@ -67,7 +67,12 @@ from flowdec.errors import CheckpointError, ConfigError
 from flowdec.filter import FlowDec, FlowDecConfig, generate_latents
 from flowdec.path import LOSS_WEIGHTINGS, LinearPath, cfm_loss, loss_weights
 from flowdec.training import distributed
-from flowdec.training.protocols import PROTOCOLS, make_corruptor, with_canonicalisation
+from flowdec.training.protocols import (
+    PROTOCOLS,
+    make_corruptor,
+    parse_family_settings,
+    with_canonicalisation,
+)
 from flowdec.velocity import PREDICTIONS, VelocityNet, VelocityNetConfig, count_parameters
 
 STATE_DIR = "train_state"
@@ -1057,6 +1062,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "family-aware (our own models of haze, snow, noise, compression, photometric loss, blur)",
     )
     p.add_argument(
+        "--family-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="family-aware only: a FamilyCorruptionConfig field to change, e.g. p_snow=0.2 or "
+        "snow_veil=0,0.8 (repeat for several); the model card records the whole config",
+    )
+    p.add_argument(
         "--canonicalise",
         choices=["none", "contrast"],
         default="none",
@@ -1157,7 +1170,10 @@ def run(args: argparse.Namespace) -> int:
     corruption_config = CorruptionConfig(
         num_fractals=args.num_fractals, fractal_kinds=tuple(args.fractal_kinds)
     )
-    corruptor, corruptions = make_corruptor(args.protocol, args.seed, corruption_config)
+    family = parse_family_settings(getattr(args, "family_set", None))
+    corruptor, corruptions = make_corruptor(
+        args.protocol, args.seed, corruption_config, family=family
+    )
     canonicalise = getattr(args, "canonicalise", "none")
     corruptor = with_canonicalisation(corruptor, canonicalise)
     if getattr(args, "augment_on", "device") == "cpu":
