@@ -80,6 +80,14 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", type=int, default=32)
     p.add_argument("--steps", type=int, default=3, help="Euler steps of the evaluation")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--quality-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="passed on to quality.py for every model, baseline included (repeat; e.g. "
+        "--quality-arg=--noise-scale=0.75 --quality-arg=--backend=onnxruntime)",
+    )
     p.add_argument("--poll-s", type=float, default=60.0)
     p.add_argument("--once", action="store_true", help="score the current export and exit")
     args = p.parse_args(argv)
@@ -97,6 +105,7 @@ def main(argv=None) -> int:
         "10",
         "--bootstrap",
         "200",
+        *args.quality_arg,
     ]
     base = None
     if args.baseline:

@@ -289,6 +289,9 @@ def main(argv=None) -> int:
         "--noise-scale", type=float, default=None, help="start-noise scale (default: model's)"
     )
     p.add_argument(
+        "--w-theta", type=float, default=None, help="eq. 12 threshold (default: model's)"
+    )
+    p.add_argument(
         "--upsample", default=None, help="working-resolution return path: guided or bicubic"
     )
     p.add_argument(
@@ -318,6 +321,8 @@ def main(argv=None) -> int:
         overrides["t_theta"] = args.t_theta
     if args.noise_scale is not None:
         overrides["noise_scale"] = args.noise_scale
+    if args.w_theta is not None:
+        overrides["w_theta"] = args.w_theta
     if args.upsample is not None:
         overrides["upsample"] = args.upsample
     if args.canonicalise is not None:
@@ -435,6 +440,7 @@ def main(argv=None) -> int:
                     "steps": full.config.steps,
                     "t_theta": full.config.t_theta,
                     "noise_scale": full.config.noise_scale,
+                    "w_theta": full.config.w_theta,
                     "upsample": full.resolution.mode,
                     "bootstrap": args.bootstrap,
                     "seed": args.seed,
