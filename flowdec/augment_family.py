@@ -12,8 +12,9 @@ it), and its models and parameters are our own:
   ramp) and an airlight ``A`` that may vary smoothly across the frame (uneven illumination of the
   haze), with a slight forward-scattering blur;
 - **snow**: one or two layers of flakes (Bernoulli impulses, disc-shaped, random size and
-  brightness), motion-streaked along a falling direction, screen-composited over a whitened,
-  desaturated frame;
+  brightness), motion-streaked along a falling direction, screen-composited over a whitened
+  frame (a veil towards bright grey, a share of each colour replaced by its luma, and an
+  exposure gain, as a camera exposing for the bright scene gives);
 - **photometric**: global contrast loss towards the frame's mean colour, its luma or a random
   grey; exposure in linear light (under and over), gamma, white-balance gains, brightness shifts;
 - **sensor noise**: Poisson-Gaussian (photon count at full scale and read noise, in its
