@@ -36,6 +36,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from quality import corrupt_all, load_pairs, psnr_batch  # noqa: E402
 
+from flowdec.decorruptor import independent_seeds  # noqa: E402
 from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
 
 CONDITIONS = [
@@ -78,7 +79,7 @@ def c3_share(fd: FlowDec, prev: np.ndarray, cur: np.ndarray, acts) -> float:
     fd.reset(seed=0)
     sent = 0
     for i in range(len(cur)):
-        fd.reset_streams([i], seeds=[i])
+        fd.reset_streams([i], seeds=independent_seeds(0, [i]))
         fd.restore_batch(prev[i : i + 1], [None], [i])
         r = fd.restore_batch(cur[i : i + 1], [acts[i]], [i])
         fd.end_stream(i)

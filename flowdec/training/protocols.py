@@ -36,7 +36,7 @@ def parse_family_settings(items: list[str] | None) -> dict:
     (low, high) range takes two comma-separated numbers, any other a single number. The values
     themselves are checked when the config is built.
     """
-    fields = {f.name: f for f in dataclasses.fields(FamilyCorruptionConfig) if f.name != "held_out"}
+    names = {f.name for f in dataclasses.fields(FamilyCorruptionConfig)} - {"held_out"}
     defaults = FamilyCorruptionConfig()
     out: dict = {}
     for item in items or []:
@@ -44,15 +44,11 @@ def parse_family_settings(items: list[str] | None) -> dict:
         key = key.strip()
         if not sep or not text.strip():
             raise ConfigError(f"family setting {item!r} is not KEY=VALUE")
-        if key not in fields:
-            raise ConfigError(f"unknown family setting {key!r}; known: {sorted(fields)}")
+        if key not in names:
+            raise ConfigError(f"unknown family setting {key!r}; known: {sorted(names)}")
         default = getattr(defaults, key)
-        kind = (
-            int
-            if isinstance(default, int)
-            or (isinstance(default, tuple) and isinstance(default[0], int))
-            else float
-        )
+        first = default[0] if isinstance(default, tuple) else default
+        kind = int if isinstance(first, int) else float
         try:
             numbers = tuple(kind(v) for v in text.split(","))
         except ValueError:
