@@ -17,10 +17,12 @@ round (which also exports the ONNX graphs on first use). Cases, per frame size a
   per-stream rate is frames/s each stream gets);
 - ``nlm``: the tuned OpenCV non-local means (no backend).
 
-Backends: ``torch`` (eager), ``onnxruntime`` (:mod:`flowdec.backends`) and
-``onnxruntime-glue1`` (the same sessions, ``--threads`` intra-op threads, with torch itself on
-one thread while the frame runs; the ONNX sessions are opened at ``--threads`` first).
-``torch-frozen`` (TorchScript graphs) can be added with ``--backends``.
+Backends: ``torch`` (eager), ``onnxruntime`` (:mod:`flowdec.backends`, the shipped settings:
+``--threads`` intra-op threads, the torch work between the sessions' calls on one thread,
+:attr:`~flowdec.filter.FlowDecConfig.glue_threads`) and ``onnxruntime-glue-all`` (the same
+sessions with ``glue_threads=0``: torch keeps ``--threads`` threads between the calls, as
+before that setting existed). ``torch-frozen`` (TorchScript graphs) can be added with
+``--backends``.
 
 Throughput: ``GFLOP`` per call is counted with torch's ``FlopCounterMode`` on the eager
 networks (for ``full``, c1 plus the c3 share of the extra U-Net evaluations; whole frames of
@@ -54,7 +56,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
 
-BACKENDS = ("torch", "torch-frozen", "onnxruntime", "onnxruntime-glue1")
+BACKENDS = ("torch", "torch-frozen", "onnxruntime", "onnxruntime-glue-all")
 
 
 @dataclass
@@ -67,7 +69,6 @@ class Case:
     fn: object
     setup: object = None
     frames: int = 1
-    glue1: bool = False
     times: list = field(default_factory=list)
     c3: list = field(default_factory=list)
     stats_of: object = None  # the FlowDec whose last_batch_stats tell whether c3 ran
@@ -143,6 +144,7 @@ def build_flowdecs(model: str, backend: str, steps: int) -> dict[str, FlowDec]:
         kw["frozen_graphs"] = True
     elif backend.startswith("onnxruntime"):
         kw["backend"] = "onnxruntime"
+        kw["glue_threads"] = 0 if backend == "onnxruntime-glue-all" else 1
     fds = {
         "c1": FlowDec.from_pretrained(model, temporal_filter=False, **kw),
         "full": FlowDec.from_pretrained(model, **kw),
@@ -154,19 +156,27 @@ def build_flowdecs(model: str, backend: str, steps: int) -> dict[str, FlowDec]:
 def size_cases(size, hw, backend, fds, dpm, light, frames, streams, runs_pairs) -> list[Case]:
     """The cases of one frame size and backend."""
     from flowdec.actions import AtomicAction
+    from flowdec.backends import glue_scope
 
     prev, cur, acts = frames
     tag = f"{hw[0]}x{hw[1]}"
-    glue1 = backend == "onnxruntime-glue1"
     c1, full, forced = fds["c1"], fds["full"], fds["forced"]
     f0 = cur[:1]
     z = c1.encode(f0)
     t = torch.full((1,), 0.5)
     ids = torch.ones(1, dtype=torch.long)
+
+    def scoped(fn):  # a network alone, with its backend's glue threads as a frame has them
+        def run():
+            with glue_scope(c1.config.backend, c1.config.glue_threads):
+                return fn()
+
+        return run
+
     cases = [
-        Case(tag, "encode", backend, lambda: c1.encode(f0)),
-        Case(tag, "decode", backend, lambda: c1.decode(z)),
-        Case(tag, "unet", backend, lambda: c1.velocity(z, t, z, z, ids)),
+        Case(tag, "encode", backend, scoped(lambda: c1.encode(f0))),
+        Case(tag, "decode", backend, scoped(lambda: c1.decode(z))),
+        Case(tag, "unet", backend, scoped(lambda: c1.velocity(z, t, z, z, ids))),
     ]
     if light is not None:
         cases.append(Case(tag, "light decode", backend, lambda: light.decode(z)))
@@ -221,8 +231,6 @@ def size_cases(size, hw, backend, fds, dpm, light, frames, streams, runs_pairs) 
                 stats_of=full,
             )
         )
-    for case in cases:
-        case.glue1 = glue1
     return cases
 
 
@@ -239,8 +247,7 @@ def torch_threads(n: int):
 def time_case(case: Case, threads: int, record: bool) -> None:
     if case.setup is not None:
         case.setup()
-    # the untimed round runs at ``threads`` so that ONNX sessions open with that many threads
-    with torch_threads(1 if case.glue1 and record else threads), torch.no_grad():
+    with torch_threads(threads), torch.no_grad():
         t0 = time.perf_counter()
         case.fn()
         ms = (time.perf_counter() - t0) * 1e3
@@ -280,7 +287,7 @@ def main(argv=None) -> int:
     p.add_argument("--severity", type=int, default=3)
     p.add_argument("--sizes", nargs="+", default=["128", "224", "480x640"])
     p.add_argument("--backends", nargs="+", choices=BACKENDS,
-                   default=["torch", "onnxruntime", "onnxruntime-glue1"])  # fmt: skip
+                   default=["torch", "onnxruntime", "onnxruntime-glue-all"])  # fmt: skip
     p.add_argument("--steps", type=int, default=3, help="Euler steps")
     p.add_argument("--streams", type=int, default=4, help="streams of the batched cases")
     p.add_argument("--runs", type=int, default=10)
@@ -317,10 +324,9 @@ def main(argv=None) -> int:
             kw = {"frozen_graphs": True} if backend == "torch-frozen" else {}
             if backend.startswith("onnxruntime"):
                 kw = {"backend": "onnxruntime"}
+                kw["glue_threads"] = 0 if backend == "onnxruntime-glue-all" else 1
             dpm = load_dec_dpm(DEFAULT_DPM_DIR, **kw)
         per_backend[backend] = (build_flowdecs(args.model, backend, args.steps), dpm)
-    if args.backends.count("onnxruntime") and "onnxruntime-glue1" in args.backends:
-        per_backend["onnxruntime-glue1"] = per_backend["onnxruntime"]  # the same sessions
     cases: list[Case] = []
     eager_flops: dict[str, dict] = {}
     dpm_steps = 5

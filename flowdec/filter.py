@@ -143,6 +143,11 @@ class FlowDecConfig(ConfigBase):
         backend: ``"torch"`` (default) or ``"onnxruntime"`` (:mod:`flowdec.backends`: the same
             weights exported to ONNX per frame size, checked against eager, cached; CPU
             float32; needs ``pip install 'flowdec-vln[onnx]'``) (runtime).
+        glue_threads: with ``backend="onnxruntime"``, the torch threads of the work between the
+            ONNX Runtime calls of a frame (checks, scaling, Euler updates, eq. 12); the sessions
+            keep torch's own count. 1 (default) keeps torch's idle OpenMP workers from spinning
+            on the cores the sessions need: on the 2-core machine a 128x128 frame took 0.8x the
+            time of leaving torch at 2 threads; 0 leaves torch's count alone (runtime).
         decoder: ``"full"`` (default, the codec's decoder) or ``"light"`` (the distilled
             :class:`~flowdec.light_decoder.LightDecoder` saved in the codec folder) (runtime).
         canonicalise: ``"none"`` or ``"contrast"``: a frame whose contrast was squeezed is
@@ -168,6 +173,7 @@ class FlowDecConfig(ConfigBase):
     frozen_graphs: bool = runtime(False)
     upsample: str = runtime("guided")
     backend: str = runtime("torch")
+    glue_threads: int = runtime(1)
     decoder: str = runtime("full")
     canonicalise: str = added_later("none")
     noise_scale: float = added_later(1.0)
@@ -196,6 +202,8 @@ class FlowDecConfig(ConfigBase):
             raise ConfigError(f"seed must lie in 0..2**63-1, got {self.seed}")
         if self.dtype not in _DTYPES:
             raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        if self.glue_threads < 0:
+            raise ConfigError(f"glue_threads must be >= 0, got {self.glue_threads}")
         if self.history_size < 0:
             raise ConfigError(f"history_size must be >= 0, got {self.history_size}")
         if self.max_streams < 1:
@@ -771,6 +779,17 @@ class FlowDec(MultiStreamDecorruptor):
             actions: per stream, the atomic action since its previous frame (None = first frame).
             stream_ids: hashable ids of the streams (default ``range(B)``).
         """
+        from flowdec.backends import glue_scope
+
+        with glue_scope(self.config.backend, self.config.glue_threads):
+            return self._restore_batch(frames, actions, stream_ids)
+
+    def _restore_batch(
+        self,
+        frames: np.ndarray | Sequence[np.ndarray],
+        actions: Sequence[AtomicAction | None],
+        stream_ids: Sequence[Hashable] | None,
+    ) -> BatchResult:
         originals = self._check_frames(frames)
         gains = np.ones(originals.shape[0])
         if self.canonicaliser is not None:

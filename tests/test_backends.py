@@ -198,6 +198,71 @@ def test_dec_dpm_on_onnxruntime_matches_eager():
     assert max_level_diff(ort.decorrupt_batch(f[1:]), eager[1:]) <= 1  # per-row, any batch
 
 
+def spy_on_graph_calls(monkeypatch) -> list[tuple[str, int, int]]:
+    """Record (graph, torch threads, session intra-op threads) at every ONNX Runtime call."""
+    from flowdec.backends.onnx_runtime import OrtGraph
+
+    calls, run = [], OrtGraph.__call__
+
+    def spy(self, *inputs):
+        out = run(self, *inputs)
+        session = self._sessions[next(reversed(self._sessions))][0]
+        threads = session.get_session_options().intra_op_num_threads
+        calls.append((self.graph, torch.get_num_threads(), threads))
+        return out
+
+    monkeypatch.setattr(OrtGraph, "__call__", spy)
+    return calls
+
+
+@pytest.fixture
+def two_torch_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+@needs_ort
+def test_a_frame_runs_torchs_glue_on_one_thread_and_the_sessions_on_torchs_own_count(
+    monkeypatch, two_torch_threads
+):
+    calls = spy_on_graph_calls(monkeypatch)
+    codec, net = tiny_codec(), VelocityNet(NET, seed=0).eval()
+    fd = FlowDec(
+        codec, net, centroids(), FlowDecConfig(steps=2, w_theta=0.0, backend="onnxruntime")
+    )
+    fd.decorrupt(frames(1)[0])  # the sessions open inside the scope, on its first frame
+    fd.decorrupt(frames(1, seed=1)[0], A.FORWARD_25)
+    assert {g for g, _, _ in calls} == {"encoder", "unet", "decoder"}
+    assert all(torch_n == 1 and session_n == 2 for _, torch_n, session_n in calls)
+    assert torch.get_num_threads() == 2  # given back after each frame
+    with pytest.raises(FrameError):
+        fd.decorrupt(np.zeros((16, 16, 4), np.float32))
+    assert torch.get_num_threads() == 2  # and after a refused one
+
+
+@needs_ort
+def test_glue_threads_zero_leaves_torch_alone_and_dec_dpm_scopes_its_frames_too(
+    monkeypatch, two_torch_threads
+):
+    calls = spy_on_graph_calls(monkeypatch)
+    codec, net = tiny_codec(), VelocityNet(NET, seed=0).eval()
+    cfg = FlowDecConfig(steps=2, temporal_filter=False, backend="onnxruntime", glue_threads=0)
+    FlowDec(codec, net, None, cfg).decorrupt(frames(1)[0])
+    assert calls and all(torch_n == 2 for _, torch_n, _ in calls)
+    calls.clear()
+    unet = VelocityNetConfig(**{**NET.to_dict(), "prediction": "velocity"})
+    model = DPMModel(DPMConfig(unet=unet, num_inference_steps=2), seed=0)
+    DecDPM(model, codec, backend="onnxruntime").decorrupt_batch(frames(2))
+    assert calls and all(torch_n == 1 and session_n == 2 for _, torch_n, session_n in calls)
+    assert torch.get_num_threads() == 2
+    with pytest.raises(ConfigError, match="glue_threads"):
+        FlowDecConfig(backend="onnxruntime", glue_threads=-1)
+    with pytest.raises(ConfigError, match="glue_threads"):
+        DecDPM(model, codec, backend="onnxruntime", glue_threads=-1)
+
+
 # ---- the cache and the export check ----------------------------------------------------------
 
 

@@ -15,6 +15,7 @@ codec slower, so ONNX Runtime (2.0x / 1.1-1.2x) dominates it there.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import torch
@@ -36,6 +37,7 @@ __all__ = [
     "BackendUnavailableError",
     "ExportMismatchError",
     "check_backend",
+    "glue_scope",
     "inference_calls",
 ]
 
@@ -45,6 +47,17 @@ def check_backend(name: object) -> str:
     if name not in BACKENDS:
         raise BackendConfigError(f"unknown backend {name!r}; known: {list(BACKENDS)}")
     return str(name)
+
+
+def glue_scope(backend: str, threads: int) -> contextlib.AbstractContextManager:
+    """Where ``backend`` runs the networks outside torch, run torch itself on ``threads``
+    threads for the work between their calls (0: torch's count unchanged); see
+    :func:`flowdec.backends.onnx_runtime.glue_threads`. A no-op for ``"torch"``."""
+    if check_backend(backend) == "torch" or threads == 0:
+        return contextlib.nullcontext()
+    from flowdec.backends.onnx_runtime import glue_threads
+
+    return glue_threads(threads)
 
 
 def inference_calls(

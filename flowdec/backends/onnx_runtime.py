@@ -10,16 +10,24 @@
   :class:`~flowdec.light_decoder.LightDecoder` as the decoder).
 
 Sessions run fp32 on the CPU with ``threads`` intra-op threads (default: torch's thread count
-when the session opens), one inter-op thread and ``session.intra_op.allow_spinning = "0"``: with
-spinning on, ONNX Runtime's idle threads compete with torch's between calls and whole frames
-took twice the time of their parts on 2 cores. Graphs hold the weights as they were when
-exported: build new wrappers after the weights change.
+when the session opens, outside any :func:`glue_threads` scope), one inter-op thread and
+``session.intra_op.allow_spinning = "0"``: with spinning on, ONNX Runtime's idle threads compete
+with torch's between calls and whole frames took twice the time of their parts on 2 cores.
+Graphs hold the weights as they were when exported: build new wrappers after the weights change.
+
+The other direction matters too: after each parallel torch op, torch's OpenMP workers spin for a
+while, and on 2 cores they take the core ONNX Runtime's next call needs. :func:`glue_threads`
+runs the torch work between the calls (input checks, latent scaling, the Euler update, eq. 12)
+on one thread; FlowDec and Dec-DPM wrap each frame batch in it
+(``benchmarks/latency.py``, ``docs/benchmark/issue21/``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -51,11 +59,40 @@ def require_onnxruntime():
     return onnxruntime
 
 
+#: torch's thread count outside the innermost :func:`glue_threads` scope (None: no scope)
+_OUTER_THREADS: contextvars.ContextVar[int | None] = contextvars.ContextVar(
+    "flowdec_outer_torch_threads", default=None
+)
+
+
+@contextlib.contextmanager
+def glue_threads(threads: int) -> Iterator[None]:
+    """Run torch on ``threads`` threads inside (0: leave torch's count as it is).
+
+    Sessions opened inside still take the count from outside the scope, so a first frame
+    restored inside it does not leave ONNX Runtime on one thread. ``torch.set_num_threads`` is
+    process-wide: inside, torch work of other Python threads runs on ``threads`` too.
+    """
+    if threads < 0:
+        raise ValueError(f"glue threads must be >= 0, got {threads}")
+    outer = torch.get_num_threads()
+    if threads == 0 or threads == outer:
+        yield
+        return
+    token = _OUTER_THREADS.set(_OUTER_THREADS.get() or outer)
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(outer)
+        _OUTER_THREADS.reset(token)
+
+
 def open_session(path: str | Path, threads: int | None = None):
     """An ``InferenceSession`` on the CPU with the options the module doc gives."""
     ort = require_onnxruntime()
     options = ort.SessionOptions()
-    options.intra_op_num_threads = int(threads or torch.get_num_threads())
+    options.intra_op_num_threads = int(threads or _OUTER_THREADS.get() or torch.get_num_threads())
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL

@@ -225,7 +225,9 @@ class DecDPM(MultiStreamDecorruptor):
     U-Net as frozen TorchScript graphs on the CPU in
     float32, as :attr:`~flowdec.filter.FlowDecConfig.frozen_graphs` does for FlowDec (off by
     default for both, so their latencies compare). ``backend="onnxruntime"`` runs the codec
-    and U-Net in ONNX Runtime (:mod:`flowdec.backends`; CPU float32, the ``onnx`` extra).
+    and U-Net in ONNX Runtime (:mod:`flowdec.backends`; CPU float32, the ``onnx`` extra), with
+    the torch work between its calls on ``glue_threads`` threads (as
+    :attr:`~flowdec.filter.FlowDecConfig.glue_threads`; 0 leaves torch's count alone).
     """
 
     name = "dec-dpm"
@@ -237,10 +239,14 @@ class DecDPM(MultiStreamDecorruptor):
         device: str | torch.device = "cpu",
         frozen_graphs: bool = False,
         backend: str = "torch",
+        glue_threads: int = 1,
     ) -> None:
         from flowdec.backends import check_backend, inference_calls
 
         check_backend(backend)
+        if not (isinstance(glue_threads, int) and glue_threads >= 0):
+            raise ConfigError(f"glue_threads must be an integer >= 0, got {glue_threads!r}")
+        self.backend, self.glue_threads = backend, glue_threads
         if frozen_graphs and backend != "torch":
             raise ConfigError(f"frozen_graphs is a torch-backend option, got backend {backend!r}")
         if model.config.unet.latent_channels != codec.latent_channels:
@@ -283,13 +289,16 @@ class DecDPM(MultiStreamDecorruptor):
             FrameError: more than ``MAX_FRAME_PIXELS`` per frame.
             DecorruptorError: the U-Net produced non-finite latents.
         """
+        from flowdec.backends import glue_scope
+
         check_frame_size(frames.shape[1], frames.shape[2])
-        x = frames_to_tensor(frames).to(self.device)
-        seeds = [self.stream_seed(s, self.seed) for s in stream_ids]
-        z = self.model.sample(self._codec.encode(x), seed=seeds, net=self._velocity)
-        if not bool(torch.isfinite(z).all()):
-            raise DecorruptorError("the Dec-DPM U-Net produced non-finite latents")
-        return tensor_to_frames(self._codec.decode(z))
+        with glue_scope(self.backend, self.glue_threads):
+            x = frames_to_tensor(frames).to(self.device)
+            seeds = [self.stream_seed(s, self.seed) for s in stream_ids]
+            z = self.model.sample(self._codec.encode(x), seed=seeds, net=self._velocity)
+            if not bool(torch.isfinite(z).all()):
+                raise DecorruptorError("the Dec-DPM U-Net produced non-finite latents")
+            return tensor_to_frames(self._codec.decode(z))
 
     # -- checkpoints
     def save_pretrained(self, folder: str | Path) -> Path:
@@ -315,6 +324,7 @@ class DecDPM(MultiStreamDecorruptor):
         device: str | torch.device = "cpu",
         frozen_graphs: bool = False,
         backend: str = "torch",
+        glue_threads: int = 1,
     ) -> DecDPM:
         """Load a folder written by :meth:`save_pretrained`; bad files raise CheckpointError.
 
@@ -343,7 +353,10 @@ class DecDPM(MultiStreamDecorruptor):
         codec = LatentCodec.from_pretrained(codec_dir, root=folder)
         model = DPMModel(config, seed=None)
         load_module_state(model.net, weights)
-        out = cls(model, codec, device=device, frozen_graphs=frozen_graphs, backend=backend)
+        out = cls(
+            model, codec, device, frozen_graphs=frozen_graphs, backend=backend,
+            glue_threads=glue_threads,
+        )  # fmt: skip
         read = [config_path, weights, codec_dir / CODEC_CONFIG, codec_dir / CODEC_WEIGHTS]
         out.checkpoint_files = {str(p): sha256_file(p) for p in read}
         return out
@@ -358,6 +371,7 @@ def load_dec_dpm(
     device: str | torch.device = "cpu",
     frozen_graphs: bool = False,
     backend: str = "torch",
+    glue_threads: int = 1,
 ) -> DecDPM:
     """Registry factory: the Dec-DPM-style baseline from ``path`` (default: the shipped one)."""
     folder = Path(path) if path is not None else DEFAULT_DPM_DIR
@@ -367,5 +381,6 @@ def load_dec_dpm(
             "`python -m flowdec.training.train_dpm --data data/pairs-train --out DIR`"
         )
     return DecDPM.from_pretrained(
-        folder, device=device, frozen_graphs=frozen_graphs, backend=backend
-    )
+        folder, device=device, frozen_graphs=frozen_graphs, backend=backend,
+        glue_threads=glue_threads,
+    )  # fmt: skip
