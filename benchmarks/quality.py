@@ -300,6 +300,13 @@ def main(argv=None) -> int:
         default=None,
         help="photometric canonicalisation before encoding (default: the model's)",
     )
+    p.add_argument(
+        "--veil-correction",
+        choices=["on", "off"],
+        default=None,
+        help="the model folder's veil correction (flowdec.veil) before encoding (default: the "
+        "model's)",
+    )
     p.add_argument("--nlm-h", type=float, nargs="+", default=[3.0, 6.0, 10.0, 15.0, 25.0])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--chunk", type=int, default=16)
@@ -327,6 +334,8 @@ def main(argv=None) -> int:
         overrides["upsample"] = args.upsample
     if args.canonicalise is not None:
         overrides["canonicalise"] = args.canonicalise
+    if args.veil_correction is not None:
+        overrides["veil_correction"] = args.veil_correction == "on"
     full = FlowDec.from_pretrained(args.model, **overrides)
     c1 = FlowDec.from_pretrained(args.model, temporal_filter=False, **overrides)
     dpm = None
@@ -371,8 +380,8 @@ def main(argv=None) -> int:
         outs["codec"] = codec_through_path(c1, cc, args.chunk)
         if dpm is not None:
             outs["dec-dpm"] = run_dpm(dpm, cc, args.chunk, args.seed)
-        if full.canonicaliser is not None:  # what the canonicalisation alone gives
-            outs["canonical"] = full.canonicaliser(cc)[0]
+        if full.canonicaliser is not None or full.veil is not None:
+            outs["canonical"] = full.canonicalise(cc)[0]  # what canonicalising alone gives
         outs["flowdec-c1"], _, _, _ = run_flowdec(c1, cp, cc, acts, args.chunk, False, args.seed)
         out_full, n3, nf, w_stats = run_flowdec(full, cp, cc, acts, args.chunk, True, args.seed)
         outs["flowdec"] = out_full
@@ -442,6 +451,8 @@ def main(argv=None) -> int:
                     "noise_scale": full.config.noise_scale,
                     "w_theta": full.config.w_theta,
                     "upsample": full.resolution.mode,
+                    "canonicalise": full.config.canonicalise,
+                    "veil_correction": full.config.veil_correction,
                     "bootstrap": args.bootstrap,
                     "seed": args.seed,
                     "severity": args.severity,

@@ -36,6 +36,7 @@ BUILTIN_COMMANDS: dict[str, str] = {
     "centroids": "flowdec.training.build_centroids",
     "calibrate": "flowdec.training.calibrate",
     "train-dpm": "flowdec.training.train_dpm",
+    "fit-veil": "flowdec.training.fit_veil",
     "export": "flowdec.backends.export_cli",
 }
 #: Order of the commands in ``flowdec --help`` (others follow, sorted).

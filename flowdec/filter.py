@@ -53,6 +53,7 @@ from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -77,6 +78,9 @@ from flowdec.errors import (
     FrameError,
 )
 from flowdec.solver import EulerSolver, start_point
+
+if TYPE_CHECKING:
+    from flowdec.veil import VeilCorrector
 
 _PRETRAINED = Path(__file__).resolve().parent / "pretrained"
 #: the shipped weights by training protocol (:mod:`flowdec.training.protocols`); each folder's
@@ -146,14 +150,20 @@ class FlowDecConfig(ConfigBase):
         glue_threads: with ``backend="onnxruntime"``, the torch threads of the work between the
             ONNX Runtime calls of a frame (checks, scaling, Euler updates, eq. 12); the sessions
             keep torch's own count. 1 (default) keeps torch's idle OpenMP workers from spinning
-            on the cores the sessions need: on the 2-core machine a 128x128 frame took 0.8x the
-            time of leaving torch at 2 threads; 0 leaves torch's count alone (runtime).
+            on the cores the sessions need: on the 2-core machine a full frame took 0.92-0.94x
+            the time it takes with torch left at 2 threads (128x128 to 480x640,
+            ``docs/benchmark/issue21/``); 0 leaves torch's count alone (runtime).
         decoder: ``"full"`` (default, the codec's decoder) or ``"light"`` (the distilled
             :class:`~flowdec.light_decoder.LightDecoder` saved in the codec folder) (runtime).
         canonicalise: ``"none"`` or ``"contrast"``: a frame whose contrast was squeezed is
             stretched back before it is encoded (:mod:`flowdec.canonical`; its gain per frame is
             in :attr:`FrameStats.contrast_gain`). A model setting, saved with it (``train-flow
             --canonicalise`` trains on such frames); folders saved before it existed read "none".
+        veil_correction: after canonicalisation, take a global veil (haze, snow's whitening,
+            exposure) off each frame with the model folder's fitted, gated colour map
+            (:mod:`flowdec.veil`, ``flowdec fit-veil``; its gate per frame is in
+            :attr:`FrameStats.veil_gate`). A model setting, saved with it; folders saved before
+            it existed read False.
         noise_scale: scale of the start noise z0 in eq. 14 (a sampling temperature) in [0, 1]:
             1 draws z0 from the standard normal as the paper does; 0 starts every frame from
             the noise's mean, so the output no longer depends on the draw (one deterministic
@@ -177,6 +187,7 @@ class FlowDecConfig(ConfigBase):
     decoder: str = runtime("full")
     canonicalise: str = added_later("none")
     noise_scale: float = added_later(1.0)
+    veil_correction: bool = added_later(False)
 
     def __post_init__(self) -> None:
         from flowdec.backends import check_backend
@@ -263,6 +274,7 @@ class FrameStats:
         note: why a check was skipped ("" when nothing was).
         skip: the kind of skip, a key of :data:`SKIP_REASONS` ("" when nothing was skipped).
         contrast_gain: the canonicalisation stretch applied before encoding (1.0 = none).
+        veil_gate: the share of the veil correction applied before encoding (0.0 = none).
     """
 
     stream: Hashable
@@ -281,6 +293,7 @@ class FrameStats:
     note: str = ""
     skip: str = ""
     contrast_gain: float = 1.0
+    veil_gate: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -399,8 +412,14 @@ class FlowDec(MultiStreamDecorruptor):
         net: VelocityModel,
         centroids: ActionCentroids | None,
         config: FlowDecConfig | None = None,
+        veil: VeilCorrector | None = None,
     ) -> None:
         self.config = config or FlowDecConfig()
+        if self.config.veil_correction and veil is None:
+            raise ConfigError(
+                "veil_correction needs a fitted VeilCorrector (a model folder's veil/, "
+                "`flowdec fit-veil`), or veil_correction=False"
+            )
         if self.config.temporal_filter and centroids is None:
             raise ConfigError(
                 "the temporal filter needs action centroids (or temporal_filter=False)"
@@ -441,6 +460,8 @@ class FlowDec(MultiStreamDecorruptor):
 
         #: stretches squeezed contrast back before encoding (:mod:`flowdec.canonical`), or None
         self.canonicaliser = make_canonicaliser(self.config.canonicalise)
+        #: takes a global veil off after that (:mod:`flowdec.veil`), or None
+        self.veil = veil if self.config.veil_correction else None
 
     def __repr__(self) -> str:
         c = self.config
@@ -449,7 +470,8 @@ class FlowDec(MultiStreamDecorruptor):
             f"FlowDec(name={self.name!r}, steps={c.steps}, t_theta={c.t_theta}, "
             f"w_theta={c.w_theta:.4g}, temporal_filter={c.temporal_filter}, working_size={size}, "
             f"upsample={c.upsample!r}, canonicalise={c.canonicalise!r}, "
-            f"noise_scale={c.noise_scale:g}, device={c.device!r}, "
+            f"noise_scale={c.noise_scale:g}, veil_correction={c.veil_correction}, "
+            f"device={c.device!r}, "
             f"dtype={c.dtype!r}, seed={c.seed})"
         )
 
@@ -790,10 +812,7 @@ class FlowDec(MultiStreamDecorruptor):
         actions: Sequence[AtomicAction | None],
         stream_ids: Sequence[Hashable] | None,
     ) -> BatchResult:
-        originals = self._check_frames(frames)
-        gains = np.ones(originals.shape[0])
-        if self.canonicaliser is not None:
-            originals, gains = self.canonicaliser(originals)
+        originals, gains, gates = self.canonicalise(self._check_frames(frames))
         b = originals.shape[0]
         if stream_ids is None:
             stream_ids = list(range(b))
@@ -821,14 +840,27 @@ class FlowDec(MultiStreamDecorruptor):
         decode_ms = (t3 - t2) * 1e3
         stats = tuple(
             dataclasses.replace(
-                s, ms=dataclasses.replace(s.ms, decode=decode_ms), contrast_gain=float(g)
+                s,
+                ms=dataclasses.replace(s.ms, decode=decode_ms),
+                contrast_gain=float(g),
+                veil_gate=float(v),
             )
-            for s, g in zip(result.stats, gains, strict=True)
+            for s, g, v in zip(result.stats, gains, gates, strict=True)
         )
         self.history.extend(stats)
         self.last_batch_stats = stats
         self.last_stats = stats[-1]
         return BatchResult(frames=out, latents=result.z_out, stats=stats)
+
+    def canonicalise(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a frame becomes before it is encoded: (B, H, W, 3) uint8 checked frames ->
+        (frames, contrast gains (B,), veil gates (B,)), the input's rows where nothing applied."""
+        gains, gates = np.ones(len(frames)), np.zeros(len(frames))
+        if self.canonicaliser is not None:
+            frames, gains = self.canonicaliser(frames)
+        if self.veil is not None:
+            frames, gates = self.veil(frames)
+        return frames, gains, gates
 
     def _decorrupt_batch(
         self,
@@ -864,6 +896,10 @@ class FlowDec(MultiStreamDecorruptor):
         save_module_state(self.net, folder / VELOCITY_FILE)
         if self.centroids is not None:
             self.centroids.save(folder)
+        if self.veil is not None:
+            from flowdec.veil import VEIL_SUBDIR
+
+            self.veil.save(folder / VEIL_SUBDIR)
         write_json(
             folder / CONFIG_FILE,
             {
@@ -967,7 +1003,15 @@ class FlowDec(MultiStreamDecorruptor):
                     f"{folder}: centroids have shape {centroids.shape}, the codec gives "
                     f"{codec.latent_channels} channels"
                 )
-        out = cls(codec, net, centroids, config)
+        veil = None
+        if config.veil_correction:
+            from flowdec.veil import CONFIG_NAME as VEIL_CONFIG
+            from flowdec.veil import VEIL_SUBDIR, VeilCorrector
+            from flowdec.veil import WEIGHTS_NAME as VEIL_WEIGHTS
+
+            veil = VeilCorrector.load(folder / VEIL_SUBDIR, root=folder)
+            read += [folder.resolve() / VEIL_SUBDIR / n for n in (VEIL_CONFIG, VEIL_WEIGHTS)]
+        out = cls(codec, net, centroids, config, veil)
         if config.decoder == "light":  # read by the constructor, from the codec folder
             from flowdec.light_decoder import LIGHT_CONFIG_NAME, LIGHT_WEIGHTS_NAME
 

@@ -305,7 +305,8 @@ def test_a_load_records_the_hash_of_every_file_it_read(saved):
 def test_saved_configs_leave_runtime_settings_out(saved):
     meta = json.loads((saved[0] / "flowdec_config.json").read_text())
     model_settings = {
-        "t_theta", "steps", "w_theta", "seed", "temporal_filter", "canonicalise", "noise_scale"
+        "t_theta", "steps", "w_theta", "seed", "temporal_filter", "canonicalise", "noise_scale",
+        "veil_correction",
     }  # fmt: skip
     assert set(meta["flowdec"]) == model_settings
     shipped = json.loads(
@@ -350,6 +351,18 @@ def _save_light(folder):
 
     cfg = LightDecoderConfig(latent_channels=4, channels=(16, 8), blocks=(1, 0))
     LightDecoder(cfg, seed=0).save_pretrained(folder)
+
+
+def _save_veil(folder):
+    from flowdec.veil import VeilConfig, VeilCorrector, VeilNet
+
+    VeilCorrector(VeilNet(8), VeilConfig(hidden=8)).save(folder)
+
+
+def _load_veil(folder):
+    from flowdec.veil import VeilCorrector
+
+    return VeilCorrector.load(folder)
 
 
 def _load_dpm(folder):
@@ -416,6 +429,11 @@ NETWORKS = {
         _save_light, _load_light, "light_decoder.json", "light_decoder.safetensors",
         _pop("config", "channels"), _put("config", "blocks", value=[1, "0"]),
         r"blocks\[1\] must be an integer",
+    ),
+    "veil": (
+        _save_veil, _load_veil, "veil.json", "veil.safetensors",
+        _pop("config", "gate_low"), _put("config", "hidden", value="8"),
+        "hidden must be an integer",
     ),
 }  # fmt: skip
 FAULTS = ("non_finite", "symlink_out", "deep_json", "non_utf8", "missing_key", "wrong_type")

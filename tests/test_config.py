@@ -107,7 +107,7 @@ def test_runtime_fields_stay_out_of_saved_files_and_are_ignored_in_old_ones():
     assert Toy.from_dict({**saved, "device": "cuda:7"}, saved=True).device == "cpu"
     runtime_names = {"device", "dtype", "history_size", "max_streams", "frozen_graphs"}
     # a process's choices, not the model's: old folders lack them, saved ones leave them out
-    runtime_names |= {"upsample", "backend", "decoder"}
+    runtime_names |= {"upsample", "backend", "glue_threads", "decoder"}
     assert FlowDecConfig.runtime_fields() == runtime_names
 
 
@@ -124,6 +124,10 @@ def test_a_model_setting_added_later_is_saved_and_old_files_get_its_old_behaviou
     assert FlowDecConfig.from_dict(scaled, saved=True).noise_scale == 0.0
     before = {k: v for k, v in scaled.items() if k != "noise_scale"}
     assert FlowDecConfig.from_dict(before, saved=True).noise_scale == 1.0  # the paper's draw
+    veiled = FlowDecConfig(veil_correction=True).to_dict(saved=True)
+    assert FlowDecConfig.from_dict(veiled, saved=True).veil_correction is True
+    no_veil = {k: v for k, v in veiled.items() if k != "veil_correction"}
+    assert FlowDecConfig.from_dict(no_veil, saved=True).veil_correction is False
 
 
 def test_replace_checks_again_and_nested_configs_build_from_dicts():

@@ -1,0 +1,265 @@
+"""Veil correction: a learned, gated global colour map that takes a veil off a frame before
+encoding.
+
+Haze, the whitening under snow, and exposure or white-balance errors lift, grey and tint a whole
+frame. The velocity U-Net normalises its features (GroupNorm) and, measured on the shipped model,
+left most of such a veil in place: under snow its output stayed 56 luma levels too bright (its
+input: 69; ``docs/benchmark/issue16/README.md``). A per-frame colour-affine map ``y -> A y + b``
+fitted with the clean frame known would lift snow from 10.7 to 22.6 dB and fog from 15.0 to
+20.4 dB on 128 unseen-scene pairs; this module predicts that map blind, from the frame alone.
+
+Model (:class:`VeilNet`): 72 frame statistics (:func:`frame_features`, read from the frame
+resized to 128x128: per-channel and luma percentiles, mean and colour covariance, saturation,
+gradients, local contrast, dark and bright channels, a white top-hat that sees snow flakes) ->
+a two-layer MLP -> 12 affine parameters (``A = I + dA``, ``b``) and a gate logit. The gate is a
+ramp from ``gate_low`` (no correction) to ``gate_high`` (all of it); fitting sets ``gate_low``
+so that a chosen share of clean training frames (99.5% by default) is left exactly as it is.
+
+Training (:mod:`flowdec.training.fit_veil`, ``flowdec fit-veil``) is family-aware: clean
+training frames corrupted by :class:`~flowdec.augment_family.FamilyCorruptor`, never the
+evaluation code. The target is the clean frame for the veil branches (haze, snow, photometric)
+and the corrupted frame itself for every other branch (noise, compression, blur and the
+held-out branch are the flow's job), plus clean frames as their own target.
+
+A folder holds ``veil.json`` (format, :class:`VeilConfig`, how it was fitted) and
+``veil.safetensors`` (the MLP and the feature normalisation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from flowdec.config import ConfigBase
+from flowdec.errors import CheckpointError, ConfigError, FrameError
+
+#: side of the square frame the features are read from (frames of other sizes are resized)
+FEATURE_SIDE = 128
+#: length of :func:`frame_features`' rows
+NUM_FEATURES = 72
+#: outputs of the MLP: 9 entries of dA, 3 of b, the gate logit
+NUM_OUTPUTS = 13
+#: folder of the veil correction inside a FlowDec model folder
+VEIL_SUBDIR = "veil"
+CONFIG_NAME = "veil.json"
+WEIGHTS_NAME = "veil.safetensors"
+VEIL_FORMAT = "flowdec-veil"
+VEIL_FORMAT_VERSION = 1
+
+_PERCENTILES = (1, 5, 10, 25, 50, 75, 90, 95, 99)
+_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+_TOPHAT_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+
+
+def _check_frames(frames: np.ndarray) -> None:
+    if not (
+        isinstance(frames, np.ndarray)
+        and frames.dtype == np.uint8
+        and frames.ndim == 4
+        and frames.shape[-1] == 3
+    ):
+        got = getattr(frames, "shape", None), getattr(frames, "dtype", type(frames).__name__)
+        raise FrameError(f"veil correction needs (B, H, W, 3) uint8 frames, got {got}")
+
+
+def frame_features(frames: np.ndarray) -> np.ndarray:
+    """(B, H, W, 3) uint8 frames -> (B, :data:`NUM_FEATURES`) float32 statistics.
+
+    Read from each frame resized to ``FEATURE_SIDE`` x ``FEATURE_SIDE`` (area interpolation),
+    in [0, 1]: percentiles of each channel (27) and of luma (9), mean colour (3), colour
+    covariance (6), saturation percentiles (4), luma gradient percentiles and mean (6), 8x8
+    block contrast (3), dark and bright channel over 8x8 blocks (5 + 5), white top-hat (4).
+    """
+    _check_frames(frames)
+    side = FEATURE_SIDE
+    if frames.shape[1:3] != (side, side):
+        frames = np.stack(
+            [cv2.resize(f, (side, side), interpolation=cv2.INTER_AREA) for f in frames]
+        )
+    y = frames.astype(np.float32) / 255.0
+    n = len(y)
+    flat = y.reshape(n, -1, 3)
+    out = [np.percentile(flat, _PERCENTILES, axis=1).transpose(1, 0, 2).reshape(n, -1)]
+    luma = y @ _LUMA
+    out.append(np.percentile(luma.reshape(n, -1), _PERCENTILES, axis=1).T)
+    mean = flat.mean(axis=1)
+    out.append(mean)
+    centred = flat - mean[:, None]
+    cov = np.einsum("npi,npj->nij", centred, centred) / flat.shape[1]
+    iu = np.triu_indices(3)
+    out.append(cov[:, iu[0], iu[1]])
+    saturation = flat.max(axis=2) - flat.min(axis=2)
+    out.append(np.percentile(saturation, (10, 50, 90, 99), axis=1).T)
+    gx = np.abs(np.diff(luma, axis=2)).reshape(n, -1)
+    gy = np.abs(np.diff(luma, axis=1)).reshape(n, -1)
+    grad = np.concatenate([gx, gy], axis=1)
+    out.append(np.percentile(grad, (50, 75, 90, 95, 99), axis=1).T)
+    out.append(grad.mean(axis=1, keepdims=True))
+    blocks = side // 8
+    block_luma = luma.reshape(n, blocks, 8, blocks, 8)
+    out.append(np.percentile(block_luma.std(axis=(2, 4)).reshape(n, -1), (10, 50, 90), axis=1).T)
+    dark = y.min(axis=3).reshape(n, blocks, 8, blocks, 8).min(axis=(2, 4)).reshape(n, -1)
+    out.append(np.percentile(dark, (5, 25, 50, 75, 95), axis=1).T)
+    bright = y.max(axis=3).reshape(n, blocks, 8, blocks, 8).max(axis=(2, 4)).reshape(n, -1)
+    out.append(np.percentile(bright, (5, 25, 50, 75, 95), axis=1).T)
+    tophat = np.stack(
+        [g - cv2.morphologyEx(g, cv2.MORPH_OPEN, _TOPHAT_KERNEL) for g in luma]
+    ).reshape(n, -1)
+    out.append(np.percentile(tophat, (90, 99, 99.9), axis=1).T)
+    out.append((tophat > 0.15).mean(axis=1, keepdims=True))
+    return np.concatenate(out, axis=1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class VeilConfig(ConfigBase):
+    """The veil model's settings (a :class:`flowdec.config.ConfigBase`).
+
+    Attributes:
+        hidden: width of the MLP's two hidden layers.
+        gate_low: gate logit at and below which a frame is left exactly as it is.
+        gate_high: gate logit at and above which the whole correction applies
+            (``gate_high > gate_low``; linear in between).
+    """
+
+    hidden: int = 64
+    gate_low: float = 0.0
+    gate_high: float = 2.0
+
+    def __post_init__(self) -> None:
+        self.check_types()
+        if not 1 <= self.hidden <= 4096:
+            raise ConfigError(f"veil hidden width must be in 1..4096, got {self.hidden}")
+        if not (np.isfinite(self.gate_low) and np.isfinite(self.gate_high)):
+            raise ConfigError("veil gate logits must be finite")
+        if not self.gate_high > self.gate_low:
+            raise ConfigError(
+                f"need gate_high > gate_low, got {self.gate_high} and {self.gate_low}"
+            )
+
+
+class VeilNet(nn.Module):
+    """Normalised frame statistics -> (B, 13): dA (9), b (3), gate logit (1); starts at zero
+    (identity map, gate logit 0)."""
+
+    def __init__(self, hidden: int = 64) -> None:
+        super().__init__()
+        self.register_buffer("feature_mean", torch.zeros(NUM_FEATURES))
+        self.register_buffer("feature_std", torch.ones(NUM_FEATURES))
+        self.mlp = nn.Sequential(
+            nn.Linear(NUM_FEATURES, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, NUM_OUTPUTS),
+        )
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.mlp((features - self.feature_mean) / self.feature_std)
+
+
+def apply_affine(pixels: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+    """Pixels (B, N, 3) in [0, 1] through each row's map ``A = I + dA``, ``b`` -> (B, N, 3)."""
+    a = torch.eye(3, dtype=pixels.dtype) + params[:, :9].reshape(-1, 3, 3)
+    b = params[:, 9:12].reshape(-1, 1, 3)
+    return (pixels @ a.transpose(1, 2) + b).clamp(0, 1)
+
+
+class VeilCorrector:
+    """The gated veil correction of a fitted :class:`VeilNet` (see the module docstring).
+
+    Args:
+        net: the fitted network (its feature normalisation included).
+        config: its :class:`VeilConfig` (the gate).
+        record: how it was fitted (saved with it).
+    """
+
+    def __init__(self, net: VeilNet, config: VeilConfig, record: dict | None = None) -> None:
+        self.net = net.eval()
+        self.config = config
+        self.record = dict(record or {})
+
+    def gates(self, params: torch.Tensor) -> torch.Tensor:
+        """(B,) share of the correction applied, in [0, 1], from the MLP's outputs (B, 13)."""
+        c = self.config
+        return ((params[:, 12] - c.gate_low) / (c.gate_high - c.gate_low)).clamp(0, 1)
+
+    @torch.no_grad()
+    def __call__(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Correct (B, H, W, 3) uint8 frames.
+
+        Returns:
+            (frames (B, H, W, 3) uint8, gates (B,)): rows whose gate is 0 are the input's rows
+            (not copies); the input is never written to.
+        """
+        params = self.net(torch.from_numpy(frame_features(frames)))
+        gates = self.gates(params)
+        out = frames
+        for i in torch.nonzero(gates > 0).flatten().tolist():
+            if out is frames:
+                out = frames.copy()
+            y = torch.from_numpy(frames[i].reshape(1, -1, 3).astype(np.float32) / 255.0)
+            mapped = apply_affine(y, params[i : i + 1])
+            z = y + float(gates[i]) * (mapped - y)
+            out[i] = (
+                (z * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).numpy().reshape(frames[i].shape)
+            )
+        return out, gates.double().numpy()
+
+    # ---- files --------------------------------------------------------------------------------
+    def save(self, folder: str | Path) -> Path:
+        """Write ``veil.json`` and ``veil.safetensors`` into ``folder``."""
+        from flowdec.checkpoint import save_module_state, write_json
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        save_module_state(self.net, folder / WEIGHTS_NAME)
+        write_json(
+            folder / CONFIG_NAME,
+            {
+                "format": VEIL_FORMAT,
+                "format_version": VEIL_FORMAT_VERSION,
+                "config": self.config.to_dict(),
+                "record": self.record,
+            },
+        )
+        return folder
+
+    @classmethod
+    def load(cls, folder: str | Path, root: str | Path | None = None) -> VeilCorrector:
+        """Read a folder written by :meth:`save`; every file must lie inside ``root`` (default
+        ``folder``).
+
+        Raises:
+            CheckpointError: a file is missing, corrupt, mismatched or non-finite, or the config
+                is invalid (the message names it).
+        """
+        from flowdec.checkpoint import load_module_state, member, read_versioned_json
+
+        folder = Path(folder)
+        root = Path(root) if root is not None else folder
+        try:
+            rel = folder.resolve().relative_to(root.resolve()).as_posix()
+        except ValueError:
+            raise CheckpointError(f"veil folder {folder} lies outside {root}") from None
+        prefix = "" if rel == "." else f"{rel}/"
+        config_path = member(root, prefix + CONFIG_NAME, "veil config")
+        meta = read_versioned_json(config_path, VEIL_FORMAT_VERSION, VEIL_FORMAT, "veil model")
+        if not isinstance(meta.get("config"), dict):
+            raise CheckpointError(f"{config_path} has no 'config' entry")
+        try:
+            config = VeilConfig.from_dict(meta["config"], saved=True)
+        except ConfigError as err:
+            raise CheckpointError(f"{config_path} is invalid: {err}") from None
+        net = VeilNet(config.hidden)
+        load_module_state(net, member(root, prefix + WEIGHTS_NAME, "veil weights"))
+        if not bool((net.feature_std > 0).all()):
+            raise CheckpointError(f"{folder / WEIGHTS_NAME}: feature_std must be positive")
+        record = meta.get("record", {})
+        return cls(net, config, record if isinstance(record, dict) else {})
