@@ -21,8 +21,9 @@ Backends: ``torch`` (eager), ``onnxruntime`` (:mod:`flowdec.backends`, the shipp
 ``--threads`` intra-op threads, the torch work between the sessions' calls on one thread,
 :attr:`~flowdec.filter.FlowDecConfig.glue_threads`) and ``onnxruntime-glue-all`` (the same
 sessions with ``glue_threads=0``: torch keeps ``--threads`` threads between the calls, as
-before that setting existed). ``torch-frozen`` (TorchScript graphs) can be added with
-``--backends``.
+before that setting existed), ``onnxruntime-no-veil`` (the shipped ONNX settings with the
+model's veil correction off, :mod:`flowdec.veil`: what the correction costs). ``torch-frozen``
+(TorchScript graphs) can be added with ``--backends``.
 
 Throughput: ``GFLOP`` per call is counted with torch's ``FlopCounterMode`` on the eager
 networks (for ``full``, c1 plus the c3 share of the extra U-Net evaluations; whole frames of
@@ -56,7 +57,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
 
-BACKENDS = ("torch", "torch-frozen", "onnxruntime", "onnxruntime-glue-all")
+BACKENDS = ("torch", "torch-frozen", "onnxruntime", "onnxruntime-glue-all", "onnxruntime-no-veil")
 
 
 @dataclass
@@ -145,6 +146,8 @@ def build_flowdecs(model: str, backend: str, steps: int) -> dict[str, FlowDec]:
     elif backend.startswith("onnxruntime"):
         kw["backend"] = "onnxruntime"
         kw["glue_threads"] = 0 if backend == "onnxruntime-glue-all" else 1
+        if backend == "onnxruntime-no-veil":
+            kw["veil_correction"] = False
     fds = {
         "c1": FlowDec.from_pretrained(model, temporal_filter=False, **kw),
         "full": FlowDec.from_pretrained(model, **kw),

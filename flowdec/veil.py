@@ -67,6 +67,16 @@ def _check_frames(frames: np.ndarray) -> None:
         raise FrameError(f"veil correction needs (B, H, W, 3) uint8 frames, got {got}")
 
 
+def _percentiles(rows: np.ndarray, q: tuple[float, ...]) -> np.ndarray:
+    """(B, N) -> (B, len(q)): numpy's default (linear) percentiles, from one sort per row."""
+    ranked = np.sort(rows, axis=1)
+    pos = np.asarray(q, dtype=np.float64) / 100.0 * (rows.shape[1] - 1)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, rows.shape[1] - 1)
+    frac = (pos - lo).astype(rows.dtype)
+    return ranked[:, lo] + frac * (ranked[:, hi] - ranked[:, lo])
+
+
 def frame_features(frames: np.ndarray) -> np.ndarray:
     """(B, H, W, 3) uint8 frames -> (B, :data:`NUM_FEATURES`) float32 statistics.
 
@@ -84,33 +94,36 @@ def frame_features(frames: np.ndarray) -> np.ndarray:
     y = frames.astype(np.float32) / 255.0
     n = len(y)
     flat = y.reshape(n, -1, 3)
-    out = [np.percentile(flat, _PERCENTILES, axis=1).transpose(1, 0, 2).reshape(n, -1)]
+    r, g, b = flat[..., 0], flat[..., 1], flat[..., 2]
+    channels = np.stack([_percentiles(c, _PERCENTILES) for c in (r, g, b)], axis=2)
+    out = [channels.reshape(n, -1)]
     luma = y @ _LUMA
-    out.append(np.percentile(luma.reshape(n, -1), _PERCENTILES, axis=1).T)
+    out.append(_percentiles(luma.reshape(n, -1), _PERCENTILES))
     mean = flat.mean(axis=1)
     out.append(mean)
     centred = flat - mean[:, None]
-    cov = np.einsum("npi,npj->nij", centred, centred) / flat.shape[1]
+    cov = centred.transpose(0, 2, 1) @ centred / flat.shape[1]
     iu = np.triu_indices(3)
     out.append(cov[:, iu[0], iu[1]])
-    saturation = flat.max(axis=2) - flat.min(axis=2)
-    out.append(np.percentile(saturation, (10, 50, 90, 99), axis=1).T)
+    high = np.maximum(np.maximum(r, g), b)
+    low = np.minimum(np.minimum(r, g), b)
+    out.append(_percentiles(high - low, (10, 50, 90, 99)))
     gx = np.abs(np.diff(luma, axis=2)).reshape(n, -1)
     gy = np.abs(np.diff(luma, axis=1)).reshape(n, -1)
     grad = np.concatenate([gx, gy], axis=1)
-    out.append(np.percentile(grad, (50, 75, 90, 95, 99), axis=1).T)
+    out.append(_percentiles(grad, (50, 75, 90, 95, 99)))
     out.append(grad.mean(axis=1, keepdims=True))
     blocks = side // 8
     block_luma = luma.reshape(n, blocks, 8, blocks, 8)
-    out.append(np.percentile(block_luma.std(axis=(2, 4)).reshape(n, -1), (10, 50, 90), axis=1).T)
-    dark = y.min(axis=3).reshape(n, blocks, 8, blocks, 8).min(axis=(2, 4)).reshape(n, -1)
-    out.append(np.percentile(dark, (5, 25, 50, 75, 95), axis=1).T)
-    bright = y.max(axis=3).reshape(n, blocks, 8, blocks, 8).max(axis=(2, 4)).reshape(n, -1)
-    out.append(np.percentile(bright, (5, 25, 50, 75, 95), axis=1).T)
+    out.append(_percentiles(block_luma.std(axis=(2, 4)).reshape(n, -1), (10, 50, 90)))
+    dark = low.reshape(n, blocks, 8, blocks, 8).min(axis=(2, 4)).reshape(n, -1)
+    out.append(_percentiles(dark, (5, 25, 50, 75, 95)))
+    bright = high.reshape(n, blocks, 8, blocks, 8).max(axis=(2, 4)).reshape(n, -1)
+    out.append(_percentiles(bright, (5, 25, 50, 75, 95)))
     tophat = np.stack(
         [g - cv2.morphologyEx(g, cv2.MORPH_OPEN, _TOPHAT_KERNEL) for g in luma]
     ).reshape(n, -1)
-    out.append(np.percentile(tophat, (90, 99, 99.9), axis=1).T)
+    out.append(_percentiles(tophat, (90, 99, 99.9)))
     out.append((tophat > 0.15).mean(axis=1, keepdims=True))
     return np.concatenate(out, axis=1).astype(np.float32)
 

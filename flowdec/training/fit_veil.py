@@ -8,9 +8,9 @@ as itself. Targets: the clean frame for the veil branches (haze, snow, photometr
 corrupted frame itself for every other branch, so the correction learns to take veils off and to
 leave everything else to the flow. The loss is the mean squared error of the gated map on
 ``--pixels`` random pixels per frame, plus a small cross-entropy that teaches the gate which
-frames carry a veil. Finally ``gate_low`` is set to the ``--clean-quantile`` quantile of the
-gate logit over the clean frames, so that share of clean training frames is left exactly as it
-is.
+frames carry a veil. Finally ``gate_low`` is set to the ``--keep-quantile`` quantile of the
+gate logit over the frames without a veil (clean ones and those of the flow's branches), so
+that share of them is left exactly as it is.
 
 Example (what the shipped family-aware folder's ``veil/`` was fitted with)::
 
@@ -113,20 +113,20 @@ def fit_veil(
     batch_size: int = 256,
     lr: float = 1e-3,
     seed: int = 0,
-    clean_quantile: float = 0.995,
+    keep_quantile: float = 0.995,
     gate_span: float = 2.0,
     val_share: float = 0.1,
     progress: bool = True,
 ) -> VeilCorrector:
     """Fit a :class:`VeilCorrector` on :func:`veil_training_set`'s output.
 
-    ``gate_low`` is the ``clean_quantile`` quantile of the gate logit over the clean rows,
-    ``gate_high = gate_low + gate_span``. The record holds the held-back rows' mean squared
-    error (fitted and identity), the gate's accuracy there and the share of veiled and of other
-    corrupted rows the gate opens for.
+    ``gate_low`` is the ``keep_quantile`` quantile of the gate logit over the rows without a
+    veil (clean and the flow's branches), ``gate_high = gate_low + gate_span``. The record holds
+    the held-back rows' mean squared error (fitted and identity) and the share of clean, veiled
+    and other corrupted rows the gate opens for.
     """
-    if not 0.0 < clean_quantile < 1.0:
-        raise ConfigError(f"clean_quantile must lie in (0, 1), got {clean_quantile}")
+    if not 0.0 < keep_quantile < 1.0:
+        raise ConfigError(f"keep_quantile must lie in (0, 1), got {keep_quantile}")
     if gate_span <= 0 or not 0.0 <= val_share < 1.0:
         raise ConfigError(
             f"need gate_span > 0 and 0 <= val_share < 1, got {gate_span}, {val_share}"
@@ -162,7 +162,8 @@ def fit_veil(
     with torch.no_grad():
         logits = torch.cat([net(feats[i : i + 4096])[:, 12] for i in range(0, len(feats), 4096)])
     clean = branches == 0
-    low = float(np.quantile(logits[torch.from_numpy(clean)].numpy(), clean_quantile))
+    kept = ~veiled.bool().numpy()
+    low = float(np.quantile(logits[torch.from_numpy(kept)].numpy(), keep_quantile))
     config = VeilConfig(hidden=hidden, gate_low=low, gate_high=low + gate_span)
     corrector = VeilCorrector(net, config)
     with torch.no_grad():
@@ -182,7 +183,7 @@ def fit_veil(
         "batch_size": batch_size,
         "lr": lr,
         "seed": seed,
-        "clean_quantile": clean_quantile,
+        "keep_quantile": keep_quantile,
         "gate_span": gate_span,
         "val_mse": val_mse,
         "val_identity_mse": identity_mse,
@@ -210,7 +211,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hidden", type=int, default=64)
     p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--clean-quantile", type=float, default=0.995)
+    p.add_argument(
+        "--keep-quantile",
+        type=float,
+        default=0.995,
+        help="share of training frames without a veil that the gate leaves exactly as they are",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument(
@@ -255,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
     data = veil_training_set(frames, args.variants, args.seed, args.pixels, family)
     corrector = fit_veil(
         data, args.hidden, args.epochs, lr=args.lr, seed=args.seed,
-        clean_quantile=args.clean_quantile,
+        keep_quantile=args.keep_quantile,
     )  # fmt: skip
     corrector.record.update(
         {
