@@ -104,9 +104,21 @@ def test_records_carry_the_filter_stats_of_each_episode_alone(tmp_path):
         n = r["frames"]
         # only this episode's frames: the first has no action, the others ran the "c3 pass"
         assert r["filter"] == {
-            "frames": n, "c3_ran": n - 1, "fused": 0, "w_mean": (n / 2 if n > 1 else None)
+            "frames": n, "c3_ran": n - 1, "fused": 0, "w_mean": (n / 2 if n > 1 else None),
+            "veiled": 0,
         }  # fmt: skip
     assert {r["decorruptor"] for r in records} == {"none", "test_harness_fakes:FakeFilter"}
+
+
+def test_the_filter_summary_counts_the_frames_the_veil_correction_touched():
+    from types import SimpleNamespace
+
+    from evaluation.harness.runner import filter_summary
+
+    stats = [SimpleNamespace(w=None, c3_ran=False, fused=False, veil_gate=g) for g in (0, 0.3, 1)]
+    summary = filter_summary(stats + [SimpleNamespace(w=1.0, c3_ran=True, fused=True)])
+    assert summary == {"frames": 4, "c3_ran": 1, "fused": 1, "w_mean": 1.0, "veiled": 2}
+    assert filter_summary([]) is None
 
 
 def test_shards_cover_every_unit_exactly_once():

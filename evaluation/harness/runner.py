@@ -246,7 +246,8 @@ def _position(env: Any) -> list[float]:
 
 def filter_summary(frame_stats: list[Any]) -> dict[str, Any] | None:
     """One episode of FlowDec :class:`~flowdec.filter.FrameStats`: how often the temporal pass
-    (c3) ran and was fused, and the mean eq. 12 distance w of the c1 output."""
+    (c3) ran and was fused, the mean eq. 12 distance w of the c1 output, and on how many frames
+    the veil correction (:mod:`flowdec.veil`) applied at all."""
     if not frame_stats:
         return None
     ws = [s.w for s in frame_stats if getattr(s, "w", None) is not None]
@@ -255,6 +256,7 @@ def filter_summary(frame_stats: list[Any]) -> dict[str, Any] | None:
         "c3_ran": sum(bool(getattr(s, "c3_ran", False)) for s in frame_stats),
         "fused": sum(bool(getattr(s, "fused", False)) for s in frame_stats),
         "w_mean": float(np.mean(ws)) if ws else None,
+        "veiled": sum(float(getattr(s, "veil_gate", 0.0)) > 0.0 for s in frame_stats),
     }
 
 
