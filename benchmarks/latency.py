@@ -139,15 +139,19 @@ def resize(frames: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return np.stack([cv2.resize(f, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) for f in frames])
 
 
-def build_flowdecs(model: str, backend: str, steps: int) -> dict[str, FlowDec]:
-    kw = {"steps": steps}
+def backend_kwargs(backend: str) -> dict:
+    """What a benchmarked backend name sets on the networks (FlowDec and Dec-DPM alike)."""
     if backend == "torch-frozen":
-        kw["frozen_graphs"] = True
-    elif backend.startswith("onnxruntime"):
-        kw["backend"] = "onnxruntime"
-        kw["glue_threads"] = 0 if backend == "onnxruntime-glue-all" else 1
-        if backend == "onnxruntime-no-veil":
-            kw["veil_correction"] = False
+        return {"frozen_graphs": True}
+    if not backend.startswith("onnxruntime"):
+        return {}
+    return {"backend": "onnxruntime", "glue_threads": 0 if backend.endswith("glue-all") else 1}
+
+
+def build_flowdecs(model: str, backend: str, steps: int) -> dict[str, FlowDec]:
+    kw = {"steps": steps, **backend_kwargs(backend)}
+    if backend == "onnxruntime-no-veil":
+        kw["veil_correction"] = False
     fds = {
         "c1": FlowDec.from_pretrained(model, temporal_filter=False, **kw),
         "full": FlowDec.from_pretrained(model, **kw),
@@ -324,11 +328,7 @@ def main(argv=None) -> int:
     for backend in args.backends:
         dpm = None
         if has_dpm:
-            kw = {"frozen_graphs": True} if backend == "torch-frozen" else {}
-            if backend.startswith("onnxruntime"):
-                kw = {"backend": "onnxruntime"}
-                kw["glue_threads"] = 0 if backend == "onnxruntime-glue-all" else 1
-            dpm = load_dec_dpm(DEFAULT_DPM_DIR, **kw)
+            dpm = load_dec_dpm(DEFAULT_DPM_DIR, **backend_kwargs(backend))
         per_backend[backend] = (build_flowdecs(args.model, backend, args.steps), dpm)
     cases: list[Case] = []
     eager_flops: dict[str, dict] = {}

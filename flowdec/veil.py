@@ -184,6 +184,11 @@ def apply_affine(pixels: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
     return (pixels @ a.transpose(1, 2) + b).clamp(0, 1)
 
 
+def blend(pixels: torch.Tensor, params: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+    """Pixels (B, N, 3) moved a share ``gate`` (B, 1, 1) of the way to :func:`apply_affine`'s."""
+    return pixels + gate * (apply_affine(pixels, params) - pixels)
+
+
 class VeilCorrector:
     """The gated veil correction of a fitted :class:`VeilNet` (see the module docstring).
 
@@ -218,8 +223,7 @@ class VeilCorrector:
             if out is frames:
                 out = frames.copy()
             y = torch.from_numpy(frames[i].reshape(1, -1, 3).astype(np.float32) / 255.0)
-            mapped = apply_affine(y, params[i : i + 1])
-            z = y + float(gates[i]) * (mapped - y)
+            z = blend(y, params[i : i + 1], gates[i].view(1, 1, 1))
             out[i] = (
                 (z * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).numpy().reshape(frames[i].shape)
             )

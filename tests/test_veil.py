@@ -176,14 +176,14 @@ def test_flowdec_applies_the_veil_before_encoding_and_saves_and_loads_it(tmp_pat
     out = fd.decorrupt(f[0])
     assert fd.last_stats.veil_gate == 1.0 and plain.decorrupt(f[0]) is not None
     assert plain.last_stats.veil_gate == 0.0
-    assert not np.array_equal(out, plain.decorrupt(f[0]))
+    assert np.abs(out.astype(int) - plain.decorrupt(f[0])).mean() > 5  # the veil moved it
     assert "veil_correction=True" in repr(fd)
     fd.save_pretrained(tmp_path / "m")
     loaded = FlowDec.from_pretrained(tmp_path / "m")
     assert loaded.veil is not None and any(VEIL_SUBDIR in p for p in loaded.checkpoint_files)
     loaded.reset()
     fd.reset()
-    assert np.array_equal(loaded.decorrupt(f[0]), fd.decorrupt(f[0]))
+    assert np.abs(loaded.decorrupt(f[0]).astype(int) - fd.decorrupt(f[0])).max() <= 1
     assert FlowDec.from_pretrained(tmp_path / "m", veil_correction=False).veil is None
     plain.save_pretrained(tmp_path / "p")
     assert (

@@ -37,12 +37,13 @@ from flowdec.veil import (
     VeilConfig,
     VeilCorrector,
     VeilNet,
-    apply_affine,
+    blend,
     frame_features,
 )
 
 #: the FamilyCorruptor branches whose target is the clean frame
 VEIL_BRANCHES: tuple[str, ...] = ("haze", "snow", "photometric")
+_VEIL_IDS = [FAMILY_BRANCHES.index(b) for b in VEIL_BRANCHES]
 
 
 def veil_training_set(
@@ -74,7 +75,6 @@ def veil_training_set(
         raise ConfigError(f"variants and pixels must be >= 1, got {variants} and {pixels}")
     corruptor = FamilyCorruptor(FamilyCorruptionConfig(**(family or {})), seed=seed)
     canon = make_canonicaliser("contrast")
-    veil_ids = [FAMILY_BRANCHES.index(b) for b in VEIL_BRANCHES]
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     n, h, w, _ = frames.shape
@@ -93,7 +93,7 @@ def veil_training_set(
         idx = rng.integers(0, h * w, (len(clean), pixels))[..., None]
         seen_px = np.take_along_axis(seen.reshape(len(clean), -1, 3), idx, axis=1)
         clean_px = np.take_along_axis(clean.reshape(len(clean), -1, 3), idx, axis=1)
-        veiled = np.isin(branch, veil_ids)[:, None, None]
+        veiled = np.isin(branch, _VEIL_IDS)[:, None, None]
         feats.append(frame_features(seen))
         inputs.append(seen_px)
         targets.append(np.where(veiled, clean_px, seen_px))
@@ -136,8 +136,8 @@ def fit_veil(
     inputs = torch.from_numpy(data["inputs"]).float() / 255.0
     targets = torch.from_numpy(data["targets"]).float() / 255.0
     branches = data["branches"]
-    veil_ids = [FAMILY_BRANCHES.index(b) for b in VEIL_BRANCHES]
-    veiled = torch.from_numpy(np.isin(branches, veil_ids)).float()
+    veil_rows = np.isin(branches, _VEIL_IDS)
+    veiled = torch.from_numpy(veil_rows).float()
     net = VeilNet(hidden)
     net.feature_mean.copy_(feats.mean(0))
     net.feature_std.copy_(feats.std(0).clamp_min(1e-6))
@@ -152,8 +152,7 @@ def fit_veil(
         for i in range(0, len(order), batch_size):
             j = order[i : i + batch_size]
             params = net(feats[j])
-            gate = torch.sigmoid(params[:, 12]).view(-1, 1, 1)
-            out = inputs[j] + gate * (apply_affine(inputs[j], params) - inputs[j])
+            out = blend(inputs[j], params, torch.sigmoid(params[:, 12]).view(-1, 1, 1))
             loss = ((out - targets[j]) ** 2).mean() + 0.01 * bce(params[:, 12], veiled[j])
             opt.zero_grad()
             loss.backward()
@@ -162,18 +161,16 @@ def fit_veil(
     with torch.no_grad():
         logits = torch.cat([net(feats[i : i + 4096])[:, 12] for i in range(0, len(feats), 4096)])
     clean = branches == 0
-    kept = ~veiled.bool().numpy()
-    low = float(np.quantile(logits[torch.from_numpy(kept)].numpy(), keep_quantile))
+    low = float(np.quantile(logits.numpy()[~veil_rows], keep_quantile))
     config = VeilConfig(hidden=hidden, gate_low=low, gate_high=low + gate_span)
     corrector = VeilCorrector(net, config)
     with torch.no_grad():
         params = net(feats[val])
-        gate = corrector.gates(params).view(-1, 1, 1)
-        out = inputs[val] + gate * (apply_affine(inputs[val], params) - inputs[val])
+        out = blend(inputs[val], params, corrector.gates(params).view(-1, 1, 1))
         val_mse = float(((out - targets[val]) ** 2).mean()) if n_val else None
         identity_mse = float(((inputs[val] - targets[val]) ** 2).mean()) if n_val else None
     opened = (logits > low).numpy()
-    other = ~clean & ~veiled.bool().numpy()
+    other = ~clean & ~veil_rows
     corrector.record = {
         "protocol": "family-aware",
         "rows": int(len(feats)),
@@ -189,7 +186,7 @@ def fit_veil(
         "val_identity_mse": identity_mse,
         "gate_opens_on": {
             "clean": float(opened[clean].mean()),
-            "veil_branches": float(opened[veiled.bool().numpy()].mean()),
+            "veil_branches": float(opened[veil_rows].mean()),
             "other_corruptions": float(opened[other].mean()) if other.any() else None,
         },
         "fit_s": round(time.perf_counter() - t0, 1),
