@@ -22,7 +22,9 @@ Backends: ``torch`` (eager), ``onnxruntime`` (:mod:`flowdec.backends`, the shipp
 :attr:`~flowdec.filter.FlowDecConfig.glue_threads`) and ``onnxruntime-glue-all`` (the same
 sessions with ``glue_threads=0``: torch keeps ``--threads`` threads between the calls, as
 before that setting existed), ``onnxruntime-no-veil`` (the shipped ONNX settings with the
-model's veil correction off, :mod:`flowdec.veil`: what the correction costs). ``torch-frozen``
+model's veil correction off, :mod:`flowdec.veil`: what the correction costs),
+``onnxruntime-no-blend`` (the same with the input blend off, :mod:`flowdec.input_blend`).
+``torch-frozen``
 (TorchScript graphs) can be added with ``--backends``.
 
 Throughput: ``GFLOP`` per call is counted with torch's ``FlopCounterMode`` on the eager
@@ -57,7 +59,10 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from flowdec.filter import DEFAULT_MODEL_DIR, FlowDec  # noqa: E402
 
-BACKENDS = ("torch", "torch-frozen", "onnxruntime", "onnxruntime-glue-all", "onnxruntime-no-veil")
+BACKENDS = (
+    "torch", "torch-frozen", "onnxruntime", "onnxruntime-glue-all", "onnxruntime-no-veil",
+    "onnxruntime-no-blend",
+)  # fmt: skip
 
 
 @dataclass
@@ -152,6 +157,8 @@ def build_flowdecs(model: str, backend: str, steps: int) -> dict[str, FlowDec]:
     kw = {"steps": steps, **backend_kwargs(backend)}
     if backend == "onnxruntime-no-veil":
         kw["veil_correction"] = False
+    if backend == "onnxruntime-no-blend":
+        kw["input_blend"] = False
     fds = {
         "c1": FlowDec.from_pretrained(model, temporal_filter=False, **kw),
         "full": FlowDec.from_pretrained(model, **kw),

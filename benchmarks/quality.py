@@ -307,6 +307,13 @@ def main(argv=None) -> int:
         help="the model folder's veil correction (flowdec.veil) before encoding (default: the "
         "model's)",
     )
+    p.add_argument(
+        "--input-blend",
+        choices=["on", "off"],
+        default=None,
+        help="the model folder's input blend (flowdec.input_blend) after decoding (default: the "
+        "model's)",
+    )
     p.add_argument("--nlm-h", type=float, nargs="+", default=[3.0, 6.0, 10.0, 15.0, 25.0])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--chunk", type=int, default=16)
@@ -336,6 +343,8 @@ def main(argv=None) -> int:
         overrides["canonicalise"] = args.canonicalise
     if args.veil_correction is not None:
         overrides["veil_correction"] = args.veil_correction == "on"
+    if args.input_blend is not None:
+        overrides["input_blend"] = args.input_blend == "on"
     full = FlowDec.from_pretrained(args.model, **overrides)
     c1 = FlowDec.from_pretrained(args.model, temporal_filter=False, **overrides)
     dpm = None
@@ -453,6 +462,7 @@ def main(argv=None) -> int:
                     "upsample": full.resolution.mode,
                     "canonicalise": full.config.canonicalise,
                     "veil_correction": full.config.veil_correction,
+                    "input_blend": full.config.input_blend,
                     "bootstrap": args.bootstrap,
                     "seed": args.seed,
                     "severity": args.severity,

@@ -16,7 +16,9 @@ import hashlib
 import json
 import os
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath, PureWindowsPath
+from typing import Any
 
 import torch
 
@@ -329,3 +331,76 @@ def unflatten_optimizer_state(tensors: Mapping[str, torch.Tensor], skeleton: dic
         return {"state": state, "param_groups": skeleton["param_groups"]}
     except (KeyError, TypeError) as err:
         raise CheckpointError(f"optimizer state does not match its skeleton: {err}") from None
+
+
+# ---- small learned heads (veil correction, input blend): one JSON and one safetensors ---------
+
+
+@dataclass(frozen=True)
+class HeadFiles:
+    """File names and format tag of a small learned head's folder (:func:`save_head`)."""
+
+    config_name: str
+    weights_name: str
+    format_name: str
+    format_version: int
+    what: str
+
+
+def save_head(
+    folder: str | Path, files: HeadFiles, net: torch.nn.Module, config: dict, record: dict
+) -> Path:
+    """Write ``files.config_name`` (format, ``config``, ``record``) and ``files.weights_name``
+    (``net``'s state) into ``folder``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_module_state(net, folder / files.weights_name)
+    write_json(
+        folder / files.config_name,
+        {
+            "format": files.format_name,
+            "format_version": files.format_version,
+            "config": config,
+            "record": record,
+        },
+    )
+    return folder
+
+
+def read_head(
+    folder: str | Path,
+    files: HeadFiles,
+    build: Callable[[dict], tuple[Any, torch.nn.Module]],
+    root: str | Path | None = None,
+) -> tuple[Any, torch.nn.Module, dict]:
+    """Read a folder written by :func:`save_head`; every file must lie inside ``root`` (default
+    ``folder``). ``build(config_dict)`` returns (typed config, empty net), raising
+    :class:`ConfigError` on a bad config. Returns (config, loaded net, record).
+
+    Raises:
+        CheckpointError: a file is missing, corrupt, mismatched or non-finite, or the config
+            is invalid (the message names it).
+    """
+    from flowdec.errors import ConfigError
+
+    folder = Path(folder)
+    root = Path(root) if root is not None else folder
+    try:
+        rel = folder.resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        raise CheckpointError(f"{files.what} folder {folder} lies outside {root}") from None
+    prefix = "" if rel == "." else f"{rel}/"
+    config_path = member(root, prefix + files.config_name, f"{files.what} config")
+    meta = read_versioned_json(config_path, files.format_version, files.format_name, files.what)
+    if not isinstance(meta.get("config"), dict):
+        raise CheckpointError(f"{config_path} has no 'config' entry")
+    try:
+        config, net = build(meta["config"])
+    except ConfigError as err:
+        raise CheckpointError(f"{config_path} is invalid: {err}") from None
+    load_module_state(net, member(root, prefix + files.weights_name, f"{files.what} weights"))
+    std = getattr(net, "feature_std", None)
+    if std is not None and not bool((std > 0).all()):
+        raise CheckpointError(f"{folder / files.weights_name}: feature_std must be positive")
+    record = meta.get("record", {})
+    return config, net.eval(), record if isinstance(record, dict) else {}

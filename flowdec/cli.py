@@ -37,6 +37,7 @@ BUILTIN_COMMANDS: dict[str, str] = {
     "calibrate": "flowdec.training.calibrate",
     "train-dpm": "flowdec.training.train_dpm",
     "fit-veil": "flowdec.training.fit_veil",
+    "fit-blend": "flowdec.training.fit_blend",
     "export": "flowdec.backends.export_cli",
 }
 #: Order of the commands in ``flowdec --help`` (others follow, sorted).

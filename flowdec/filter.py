@@ -80,6 +80,7 @@ from flowdec.errors import (
 from flowdec.solver import EulerSolver, start_point
 
 if TYPE_CHECKING:
+    from flowdec.input_blend import InputBlend
     from flowdec.veil import VeilCorrector
 
 _PRETRAINED = Path(__file__).resolve().parent / "pretrained"
@@ -164,6 +165,11 @@ class FlowDecConfig(ConfigBase):
             (:mod:`flowdec.veil`, ``flowdec fit-veil``; its gate per frame is in
             :attr:`FrameStats.veil_gate`). A model setting, saved with it; folders saved before
             it existed read False.
+        input_blend: after decoding and the return to the agent's size, give back per frame a
+            learned share of each band of the encoded frame that the restoration changed
+            (:mod:`flowdec.input_blend`, ``flowdec fit-blend``; the weights per frame are in
+            :attr:`FrameStats.blend_weights`). A model setting, saved with it; folders saved
+            before it existed read False.
         noise_scale: scale of the start noise z0 in eq. 14 (a sampling temperature) in [0, 1]:
             1 draws z0 from the standard normal as the paper does; 0 starts every frame from
             the noise's mean, so the output no longer depends on the draw (one deterministic
@@ -188,6 +194,7 @@ class FlowDecConfig(ConfigBase):
     canonicalise: str = added_later("none")
     noise_scale: float = added_later(1.0)
     veil_correction: bool = added_later(False)
+    input_blend: bool = added_later(False)
 
     def __post_init__(self) -> None:
         from flowdec.backends import check_backend
@@ -275,6 +282,8 @@ class FrameStats:
         skip: the kind of skip, a key of :data:`SKIP_REASONS` ("" when nothing was skipped).
         contrast_gain: the canonicalisation stretch applied before encoding (1.0 = none).
         veil_gate: the share of the veil correction applied before encoding (0.0 = none).
+        blend_weights: the input blend's weights, in the order of
+            :data:`flowdec.input_blend.BLEND_TERMS`; None when it is off.
     """
 
     stream: Hashable
@@ -294,6 +303,7 @@ class FrameStats:
     skip: str = ""
     contrast_gain: float = 1.0
     veil_gate: float = 0.0
+    blend_weights: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -413,12 +423,18 @@ class FlowDec(MultiStreamDecorruptor):
         centroids: ActionCentroids | None,
         config: FlowDecConfig | None = None,
         veil: VeilCorrector | None = None,
+        blend: InputBlend | None = None,
     ) -> None:
         self.config = config or FlowDecConfig()
         if self.config.veil_correction and veil is None:
             raise ConfigError(
                 "veil_correction needs a fitted VeilCorrector (a model folder's veil/, "
                 "`flowdec fit-veil`), or veil_correction=False"
+            )
+        if self.config.input_blend and blend is None:
+            raise ConfigError(
+                "input_blend needs a fitted InputBlend (a model folder's blend/, "
+                "`flowdec fit-blend`), or input_blend=False"
             )
         if self.config.temporal_filter and centroids is None:
             raise ConfigError(
@@ -462,6 +478,8 @@ class FlowDec(MultiStreamDecorruptor):
         self.canonicaliser = make_canonicaliser(self.config.canonicalise)
         #: takes a global veil off after that (:mod:`flowdec.veil`), or None
         self.veil = veil if self.config.veil_correction else None
+        #: gives back bands of the encoded frame after decoding (:mod:`flowdec.input_blend`)
+        self.blend = blend if self.config.input_blend else None
 
     def __repr__(self) -> str:
         c = self.config
@@ -471,6 +489,7 @@ class FlowDec(MultiStreamDecorruptor):
             f"w_theta={c.w_theta:.4g}, temporal_filter={c.temporal_filter}, working_size={size}, "
             f"upsample={c.upsample!r}, canonicalise={c.canonicalise!r}, "
             f"noise_scale={c.noise_scale:g}, veil_correction={c.veil_correction}, "
+            f"input_blend={c.input_blend}, "
             f"device={c.device!r}, "
             f"dtype={c.dtype!r}, seed={c.seed})"
         )
@@ -812,7 +831,7 @@ class FlowDec(MultiStreamDecorruptor):
         actions: Sequence[AtomicAction | None],
         stream_ids: Sequence[Hashable] | None,
     ) -> BatchResult:
-        originals, gains, gates = self.canonicalise(self._check_frames(frames))
+        originals, gains, gates, frame_stats = self.prepare(self._check_frames(frames))
         b = originals.shape[0]
         if stream_ids is None:
             stream_ids = list(range(b))
@@ -829,6 +848,9 @@ class FlowDec(MultiStreamDecorruptor):
             out = self.decode(result.z_out)
             if path is not None:
                 out = path.from_working(out, originals)
+            weights = None
+            if self.blend is not None:
+                out, weights = self.blend(originals, out, frame_stats)
         except BaseException:  # the frames never reached anyone: forget them again
             for s, state in before.items():
                 if state is None:
@@ -844,8 +866,9 @@ class FlowDec(MultiStreamDecorruptor):
                 ms=dataclasses.replace(s.ms, decode=decode_ms),
                 contrast_gain=float(g),
                 veil_gate=float(v),
+                blend_weights=None if weights is None else tuple(float(x) for x in weights[i]),
             )
-            for s, g, v in zip(result.stats, gains, gates, strict=True)
+            for i, (s, g, v) in enumerate(zip(result.stats, gains, gates, strict=True))
         )
         self.history.extend(stats)
         self.last_batch_stats = stats
@@ -855,12 +878,24 @@ class FlowDec(MultiStreamDecorruptor):
     def canonicalise(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What a frame becomes before it is encoded: (B, H, W, 3) uint8 checked frames ->
         (frames, contrast gains (B,), veil gates (B,)), the input's rows where nothing applied."""
+        return self.prepare(frames)[:3]
+
+    def prepare(
+        self, frames: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`canonicalise`, plus the frame statistics (B, 72) of the canonicalised frames
+        that the veil correction and the input blend read (None when neither is on)."""
         gains, gates = np.ones(len(frames)), np.zeros(len(frames))
         if self.canonicaliser is not None:
             frames, gains = self.canonicaliser(frames)
+        stats = None
+        if self.veil is not None or self.blend is not None:
+            from flowdec.veil import frame_features
+
+            stats = frame_features(frames)
         if self.veil is not None:
-            frames, gates = self.veil(frames)
-        return frames, gains, gates
+            frames, gates = self.veil(frames, stats)
+        return frames, gains, gates, stats
 
     def _decorrupt_batch(
         self,
@@ -900,6 +935,10 @@ class FlowDec(MultiStreamDecorruptor):
             from flowdec.veil import VEIL_SUBDIR
 
             self.veil.save(folder / VEIL_SUBDIR)
+        if self.blend is not None:
+            from flowdec.input_blend import BLEND_SUBDIR
+
+            self.blend.save(folder / BLEND_SUBDIR)
         write_json(
             folder / CONFIG_FILE,
             {
@@ -1011,7 +1050,19 @@ class FlowDec(MultiStreamDecorruptor):
 
             veil = VeilCorrector.load(folder / VEIL_SUBDIR, root=folder)
             read += [folder.resolve() / VEIL_SUBDIR / n for n in (VEIL_CONFIG, VEIL_WEIGHTS)]
-        out = cls(codec, net, centroids, config, veil)
+        blend = None
+        if config.input_blend:
+            from flowdec.input_blend import BLEND_FILES, BLEND_SUBDIR, InputBlend
+
+            if not (folder / BLEND_SUBDIR).is_dir():
+                raise CheckpointError(
+                    f"input_blend is on but {folder} has no {BLEND_SUBDIR}/ folder (fit one with "
+                    "`flowdec fit-blend --model FOLDER`, or pass input_blend=False)"
+                )
+            blend = InputBlend.load(folder / BLEND_SUBDIR, root=folder)
+            names = (BLEND_FILES.config_name, BLEND_FILES.weights_name)
+            read += [folder.resolve() / BLEND_SUBDIR / n for n in names]
+        out = cls(codec, net, centroids, config, veil, blend)
         if config.decoder == "light":  # read by the constructor, from the codec folder
             from flowdec.light_decoder import LIGHT_CONFIG_NAME, LIGHT_WEIGHTS_NAME
 

@@ -35,8 +35,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from flowdec.checkpoint import HeadFiles
 from flowdec.config import ConfigBase
-from flowdec.errors import CheckpointError, ConfigError, FrameError
+from flowdec.errors import ConfigError, FrameError
 
 #: side of the square frame the features are read from (frames of other sizes are resized)
 FEATURE_SIDE = 128
@@ -50,6 +51,7 @@ CONFIG_NAME = "veil.json"
 WEIGHTS_NAME = "veil.safetensors"
 VEIL_FORMAT = "flowdec-veil"
 VEIL_FORMAT_VERSION = 1
+VEIL_FILES = HeadFiles(CONFIG_NAME, WEIGHTS_NAME, VEIL_FORMAT, VEIL_FORMAT_VERSION, "veil model")
 
 _PERCENTILES = (1, 5, 10, 25, 50, 75, 90, 95, 99)
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
@@ -209,14 +211,26 @@ class VeilCorrector:
         return ((params[:, 12] - c.gate_low) / (c.gate_high - c.gate_low)).clamp(0, 1)
 
     @torch.no_grad()
-    def __call__(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(
+        self, frames: np.ndarray, features: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Correct (B, H, W, 3) uint8 frames.
+
+        Args:
+            features: their :func:`frame_features`, when the caller has them already.
 
         Returns:
             (frames (B, H, W, 3) uint8, gates (B,)): rows whose gate is 0 are the input's rows
             (not copies); the input is never written to.
         """
-        params = self.net(torch.from_numpy(frame_features(frames)))
+        if features is None:
+            features = frame_features(frames)
+        elif features.shape != (len(frames), NUM_FEATURES):
+            raise FrameError(
+                f"veil correction needs ({len(frames)}, {NUM_FEATURES}) features, got "
+                f"{features.shape}"
+            )
+        params = self.net(torch.from_numpy(features))
         gates = self.gates(params)
         out = frames
         for i in torch.nonzero(gates > 0).flatten().tolist():
@@ -232,21 +246,9 @@ class VeilCorrector:
     # ---- files --------------------------------------------------------------------------------
     def save(self, folder: str | Path) -> Path:
         """Write ``veil.json`` and ``veil.safetensors`` into ``folder``."""
-        from flowdec.checkpoint import save_module_state, write_json
+        from flowdec.checkpoint import save_head
 
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        save_module_state(self.net, folder / WEIGHTS_NAME)
-        write_json(
-            folder / CONFIG_NAME,
-            {
-                "format": VEIL_FORMAT,
-                "format_version": VEIL_FORMAT_VERSION,
-                "config": self.config.to_dict(),
-                "record": self.record,
-            },
-        )
-        return folder
+        return save_head(folder, VEIL_FILES, self.net, self.config.to_dict(), self.record)
 
     @classmethod
     def load(cls, folder: str | Path, root: str | Path | None = None) -> VeilCorrector:
@@ -257,26 +259,11 @@ class VeilCorrector:
             CheckpointError: a file is missing, corrupt, mismatched or non-finite, or the config
                 is invalid (the message names it).
         """
-        from flowdec.checkpoint import load_module_state, member, read_versioned_json
+        from flowdec.checkpoint import read_head
 
-        folder = Path(folder)
-        root = Path(root) if root is not None else folder
-        try:
-            rel = folder.resolve().relative_to(root.resolve()).as_posix()
-        except ValueError:
-            raise CheckpointError(f"veil folder {folder} lies outside {root}") from None
-        prefix = "" if rel == "." else f"{rel}/"
-        config_path = member(root, prefix + CONFIG_NAME, "veil config")
-        meta = read_versioned_json(config_path, VEIL_FORMAT_VERSION, VEIL_FORMAT, "veil model")
-        if not isinstance(meta.get("config"), dict):
-            raise CheckpointError(f"{config_path} has no 'config' entry")
-        try:
-            config = VeilConfig.from_dict(meta["config"], saved=True)
-        except ConfigError as err:
-            raise CheckpointError(f"{config_path} is invalid: {err}") from None
-        net = VeilNet(config.hidden)
-        load_module_state(net, member(root, prefix + WEIGHTS_NAME, "veil weights"))
-        if not bool((net.feature_std > 0).all()):
-            raise CheckpointError(f"{folder / WEIGHTS_NAME}: feature_std must be positive")
-        record = meta.get("record", {})
-        return cls(net, config, record if isinstance(record, dict) else {})
+        def build(entry: dict) -> tuple[VeilConfig, VeilNet]:
+            config = VeilConfig.from_dict(entry, saved=True)
+            return config, VeilNet(config.hidden)
+
+        config, net, record = read_head(folder, VEIL_FILES, build, root)
+        return cls(net, config, record)

@@ -306,7 +306,7 @@ def test_saved_configs_leave_runtime_settings_out(saved):
     meta = json.loads((saved[0] / "flowdec_config.json").read_text())
     model_settings = {
         "t_theta", "steps", "w_theta", "seed", "temporal_filter", "canonicalise", "noise_scale",
-        "veil_correction",
+        "veil_correction", "input_blend",
     }  # fmt: skip
     assert set(meta["flowdec"]) == model_settings
     shipped = json.loads(
@@ -363,6 +363,18 @@ def _load_veil(folder):
     from flowdec.veil import VeilCorrector
 
     return VeilCorrector.load(folder)
+
+
+def _save_blend(folder):
+    from flowdec.input_blend import BlendConfig, BlendNet, InputBlend
+
+    InputBlend(BlendNet(8), BlendConfig(hidden=8)).save(folder)
+
+
+def _load_blend(folder):
+    from flowdec.input_blend import InputBlend
+
+    return InputBlend.load(folder)
 
 
 def _load_dpm(folder):
@@ -434,6 +446,11 @@ NETWORKS = {
         _save_veil, _load_veil, "veil.json", "veil.safetensors",
         _pop("config", "gate_low"), _put("config", "hidden", value="8"),
         "hidden must be an integer",
+    ),
+    "blend": (
+        _save_blend, _load_blend, "blend.json", "blend.safetensors",
+        _pop("config", "band_sigma"), _put("config", "band_side", value="128"),
+        "band_side must be an integer",
     ),
 }  # fmt: skip
 FAULTS = ("non_finite", "symlink_out", "deep_json", "non_utf8", "missing_key", "wrong_type")

@@ -105,19 +105,26 @@ def test_records_carry_the_filter_stats_of_each_episode_alone(tmp_path):
         # only this episode's frames: the first has no action, the others ran the "c3 pass"
         assert r["filter"] == {
             "frames": n, "c3_ran": n - 1, "fused": 0, "w_mean": (n / 2 if n > 1 else None),
-            "veiled": 0,
+            "veiled": 0, "blend_mean": None,
         }  # fmt: skip
     assert {r["decorruptor"] for r in records} == {"none", "test_harness_fakes:FakeFilter"}
 
 
-def test_the_filter_summary_counts_the_frames_the_veil_correction_touched():
+def test_the_filter_summary_counts_the_veiled_frames_and_averages_the_blend_weights():
     from types import SimpleNamespace
 
     from evaluation.harness.runner import filter_summary
 
     stats = [SimpleNamespace(w=None, c3_ran=False, fused=False, veil_gate=g) for g in (0, 0.3, 1)]
     summary = filter_summary(stats + [SimpleNamespace(w=1.0, c3_ran=True, fused=True)])
-    assert summary == {"frames": 4, "c3_ran": 1, "fused": 1, "w_mean": 1.0, "veiled": 2}
+    assert summary == {
+        "frames": 4, "c3_ran": 1, "fused": 1, "w_mean": 1.0, "veiled": 2, "blend_mean": None
+    }  # fmt: skip
+    blended = [
+        SimpleNamespace(w=None, c3_ran=False, fused=False, blend_weights=(0.2, 1, 0, 0.5)),
+        SimpleNamespace(w=None, c3_ran=False, fused=False, blend_weights=(0.4, 0, 0, 0.5)),
+    ]
+    assert filter_summary(blended)["blend_mean"] == [0.3, 0.5, 0.0, 0.5]
     assert filter_summary([]) is None
 
 

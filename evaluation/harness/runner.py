@@ -246,17 +246,20 @@ def _position(env: Any) -> list[float]:
 
 def filter_summary(frame_stats: list[Any]) -> dict[str, Any] | None:
     """One episode of FlowDec :class:`~flowdec.filter.FrameStats`: how often the temporal pass
-    (c3) ran and was fused, the mean eq. 12 distance w of the c1 output, and on how many frames
-    the veil correction (:mod:`flowdec.veil`) applied at all."""
+    (c3) ran and was fused, the mean eq. 12 distance w of the c1 output, on how many frames
+    the veil correction (:mod:`flowdec.veil`) applied at all, and the input blend's mean
+    weights (:mod:`flowdec.input_blend`; None when it was off)."""
     if not frame_stats:
         return None
     ws = [s.w for s in frame_stats if getattr(s, "w", None) is not None]
+    blends = [s.blend_weights for s in frame_stats if getattr(s, "blend_weights", None)]
     return {
         "frames": len(frame_stats),
         "c3_ran": sum(bool(getattr(s, "c3_ran", False)) for s in frame_stats),
         "fused": sum(bool(getattr(s, "fused", False)) for s in frame_stats),
         "w_mean": float(np.mean(ws)) if ws else None,
         "veiled": sum(float(getattr(s, "veil_gate", 0.0)) > 0.0 for s in frame_stats),
+        "blend_mean": [round(float(x), 4) for x in np.mean(blends, axis=0)] if blends else None,
     }
 
 

@@ -75,6 +75,23 @@ def make_corruptor(
         family: fields of :class:`FamilyCorruptionConfig` that differ from its defaults
             (family-aware only; see :func:`parse_family_settings`).
     """
+    corruptor, description = protocol_corruptor(protocol, seed, held_out, family)
+
+    def corrupt_pair(cur: torch.Tensor, prev: torch.Tensor, gen: torch.Generator):
+        return corruptor.corrupt_pair(cur, prev, gen)
+
+    corrupt_pair.runs_on_device = True  # torch ops on the frames' device (train_flow.encode_pairs)
+    return corrupt_pair, description
+
+
+def protocol_corruptor(
+    protocol: str,
+    seed: int = 0,
+    held_out: CorruptionConfig | None = None,
+    family: dict | None = None,
+) -> tuple[TrainingCorruptor | FamilyCorruptor, dict]:
+    """:func:`make_corruptor`'s corruptor object itself (its ``corrupt_pair_with_info`` gives
+    each sample's branch, an index into ``description["branches"]``) and the description."""
     held_out = held_out or CorruptionConfig()
     if family and protocol != "family-aware":
         raise ConfigError(f"family settings {sorted(family)} need the family-aware protocol")
@@ -95,12 +112,7 @@ def make_corruptor(
         }
     else:
         raise ConfigError(f"unknown training protocol {protocol!r}; known: {list(PROTOCOLS)}")
-
-    def corrupt_pair(cur: torch.Tensor, prev: torch.Tensor, gen: torch.Generator):
-        return corruptor.corrupt_pair(cur, prev, gen)
-
-    corrupt_pair.runs_on_device = True  # torch ops on the frames' device (train_flow.encode_pairs)
-    return corrupt_pair, description
+    return corruptor, description
 
 
 def with_canonicalisation(corruptor: PairCorruptor, mode: str) -> PairCorruptor:

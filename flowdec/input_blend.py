@@ -1,0 +1,242 @@
+"""Input blend: give back, band by band, what the codec took from a frame the flow did not need
+to change.
+
+FlowDec's output passes through the VAE codec, which loses detail (32.8 dB on clean 128x128
+frames) and, under a mild corruption such as JPEG, more than the corruption did: on 128 unseen
+pairs the restoration scored 29.10 dB under JPEG against its input's 28.95 and tuned NLM's
+29.48, while the mean of restoration and input scored 29.63 and the best per-frame mix 30.0.
+Under noise the input's coarse band is worth keeping (+0.4 dB), under snow nothing of it is.
+
+So, after decoding and the return to the agent's size, the output becomes
+
+    out = restored + w_low * low(d) + w_mid * mid(d) + w_high * high(d) + w_smooth * high(s)
+
+with ``d = source - restored`` (``source``: the frame as it was encoded, after canonicalisation
+and the veil correction), ``s = bilateral(source) - source`` (an edge-keeping smoothing that
+takes JPEG's block edges and ringing down) and three Gaussian bands split at ``band_sigma`` and
+``band_sigma`` + ``coarse_sigma`` (working-size pixels; the split is computed at the working
+size, the finest band keeps everything above it at the agent's size). The four weights lie in
+[0, 1] and are predicted per frame by a small MLP (:class:`BlendNet`) from the veil's 72 frame
+statistics of the canonicalised frame (:func:`flowdec.veil.frame_features`), the log energy of
+each of the four regressors and the frame's size. All weights 0 is the restoration itself, all
+of ``w_low``, ``w_mid``, ``w_high`` 1 (and ``w_smooth`` 0) is the source frame.
+
+Fitting (:mod:`flowdec.training.fit_blend`, ``flowdec fit-blend``) uses the model folder's own
+training protocol (held-out or family-aware corruptions, never the evaluation code) and that
+folder's own restorations, minimising the squared error to the clean frame.
+
+A folder holds ``blend.json`` (format, :class:`BlendConfig`, how it was fitted) and
+``blend.safetensors`` (the MLP and its feature normalisation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from flowdec.checkpoint import HeadFiles
+from flowdec.config import ConfigBase
+from flowdec.errors import ConfigError, FrameError
+from flowdec.veil import NUM_FEATURES as NUM_FRAME_FEATURES
+
+#: the regressors, in the order of the weights
+BLEND_TERMS: tuple[str, ...] = ("low", "mid", "high", "smooth")
+NUM_TERMS = len(BLEND_TERMS)
+#: MLP inputs: frame statistics, regressor log energies, log(frame side / working side)
+NUM_FEATURES = NUM_FRAME_FEATURES + NUM_TERMS + 1
+#: folder of the input blend inside a FlowDec model folder
+BLEND_SUBDIR = "blend"
+CONFIG_NAME = "blend.json"
+WEIGHTS_NAME = "blend.safetensors"
+BLEND_FILES = HeadFiles(CONFIG_NAME, WEIGHTS_NAME, "flowdec-input-blend", 1, "input blend")
+
+
+@dataclass(frozen=True)
+class BlendConfig(ConfigBase):
+    """The input blend's settings (a :class:`flowdec.config.ConfigBase`).
+
+    Attributes:
+        hidden: width of the MLP's two hidden layers.
+        band_side: the side at which the bands are split (the model's working size).
+        band_sigma: Gaussian sigma (``band_side`` pixels) between the high and the mid band.
+        coarse_sigma: sigma of the second blur, between the mid and the low band.
+        bilateral_diameter / bilateral_sigma_color / bilateral_sigma_space: the smoothing of
+            the ``smooth`` term (:func:`cv2.bilateralFilter` at the agent's size, 0-255 levels).
+    """
+
+    hidden: int = 64
+    band_side: int = 128
+    band_sigma: float = 1.0
+    coarse_sigma: float = 4.0
+    bilateral_diameter: int = 5
+    bilateral_sigma_color: float = 25.0
+    bilateral_sigma_space: float = 3.0
+
+    def __post_init__(self) -> None:
+        self.check_types()
+        if not 1 <= self.hidden <= 4096:
+            raise ConfigError(f"blend hidden width must lie in [1, 4096], got {self.hidden}")
+        if self.band_side < 8:
+            raise ConfigError(f"blend band_side must be >= 8, got {self.band_side}")
+        sigmas = ("band_sigma", "coarse_sigma", "bilateral_sigma_color", "bilateral_sigma_space")
+        for name in sigmas:
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"blend {name} must be a finite number > 0, got {value}")
+        if not 1 <= self.bilateral_diameter <= 15:
+            raise ConfigError(
+                f"blend bilateral_diameter must lie in [1, 15], got {self.bilateral_diameter}"
+            )
+
+
+class BlendNet(nn.Module):
+    """Normalised features (B, :data:`NUM_FEATURES`) -> (B, 4) weight logits; starts near the
+    restoration itself (weights sigmoid(-3) = 0.05)."""
+
+    def __init__(self, hidden: int = 64) -> None:
+        super().__init__()
+        self.register_buffer("feature_mean", torch.zeros(NUM_FEATURES))
+        self.register_buffer("feature_std", torch.ones(NUM_FEATURES))
+        self.mlp = nn.Sequential(
+            nn.Linear(NUM_FEATURES, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, NUM_TERMS),
+        )
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.constant_(self.mlp[-1].bias, -3.0)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.mlp((features - self.feature_mean) / self.feature_std)
+
+
+def _check_pair(source: np.ndarray, restored: np.ndarray) -> None:
+    for name, x in (("source", source), ("restored", restored)):
+        if not (
+            isinstance(x, np.ndarray) and x.dtype == np.uint8 and x.ndim == 4 and x.shape[-1] == 3
+        ):
+            got = getattr(x, "shape", None), getattr(x, "dtype", type(x).__name__)
+            raise FrameError(f"input blend needs (B, H, W, 3) uint8 {name} frames, got {got}")
+    if source.shape != restored.shape:
+        raise FrameError(
+            f"input blend: source {source.shape} and restored {restored.shape} frames differ"
+        )
+
+
+def _split(x: np.ndarray, side: int, sigmas: tuple[float, ...]) -> list[np.ndarray]:
+    """(H, W, 3) float32 -> [x - L1, L1 - L2, ..., L_last] with ``L_k`` the k-th successive
+    Gaussian blur, taken at ``side`` x ``side`` and brought back to (H, W) bilinearly."""
+    h, w = x.shape[:2]
+    resized = (h, w) != (side, side)
+    small = cv2.resize(x, (side, side), interpolation=cv2.INTER_AREA) if resized else x
+    lows = []
+    for s in sigmas:
+        small = cv2.GaussianBlur(small, (0, 0), s)
+        lows.append(small)
+
+    def up(a: np.ndarray) -> np.ndarray:
+        return cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR) if resized else a
+
+    ups = [up(a) for a in lows]
+    return [x - ups[0], *(ups[k] - ups[k + 1] for k in range(len(ups) - 1)), ups[-1]]
+
+
+def blend_regressors(source: np.ndarray, restored: np.ndarray, config: BlendConfig) -> np.ndarray:
+    """(B, H, W, 3) uint8 source and restored frames -> (B, 4, H, W, 3) float32 regressors
+    (0-255 units), in the order of :data:`BLEND_TERMS`."""
+    _check_pair(source, restored)
+    c = config
+    out = np.empty((len(source), NUM_TERMS, *source.shape[1:]), dtype=np.float32)
+    for i, (x, y) in enumerate(zip(source, restored, strict=True)):
+        xf = x.astype(np.float32)
+        out[i, :3] = _split(xf - y.astype(np.float32), c.band_side, (c.band_sigma, c.coarse_sigma))
+        smooth = cv2.bilateralFilter(
+            x, c.bilateral_diameter, c.bilateral_sigma_color, c.bilateral_sigma_space
+        ).astype(np.float32)
+        out[i, 3] = _split(smooth - xf, c.band_side, (c.band_sigma,))[0]
+    return out
+
+
+def blend_features(frame_stats: np.ndarray, regressors: np.ndarray, band_side: int) -> np.ndarray:
+    """(B, 72) frame statistics and (B, 4, H, W, 3) regressors -> (B, :data:`NUM_FEATURES`)."""
+    energy = np.log1p((regressors.astype(np.float64) ** 2).mean(axis=(2, 3, 4)))
+    side = np.full((len(frame_stats), 1), np.log(min(regressors.shape[2:4]) / band_side))
+    return np.concatenate([frame_stats, energy, side], axis=1).astype(np.float32)
+
+
+def combine(restored: np.ndarray, regressors: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(B, H, W, 3) uint8 + sum_k weights (B, 4) * regressors (B, 4, H, W, 3) -> uint8."""
+    out = restored.astype(np.float32) + np.einsum("bk,bkhwc->bhwc", weights, regressors)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+class InputBlend:
+    """A fitted :class:`BlendNet` and its :class:`BlendConfig` (see the module docstring).
+
+    Args:
+        net: the fitted network (its feature normalisation included).
+        config: its settings.
+        record: how it was fitted (saved with it).
+    """
+
+    def __init__(self, net: BlendNet, config: BlendConfig, record: dict | None = None) -> None:
+        self.net = net.eval()
+        self.config = config
+        self.record = dict(record or {})
+
+    @torch.no_grad()
+    def weights(self, features: np.ndarray) -> np.ndarray:
+        """(B, :data:`NUM_FEATURES`) -> (B, 4) weights in [0, 1]."""
+        return torch.sigmoid(self.net(torch.from_numpy(features))).double().numpy()
+
+    def __call__(
+        self, source: np.ndarray, restored: np.ndarray, frame_stats: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Blend (B, H, W, 3) uint8 ``source`` frames into their ``restored`` versions.
+
+        Args:
+            frame_stats: (B, 72) :func:`flowdec.veil.frame_features` of the canonicalised
+                frames (before the veil correction), as in fitting.
+
+        Returns:
+            (frames (B, H, W, 3) uint8, weights (B, 4) in the order of :data:`BLEND_TERMS`).
+        """
+        if frame_stats.shape != (len(source), NUM_FRAME_FEATURES):
+            raise FrameError(
+                f"input blend needs ({len(source)}, {NUM_FRAME_FEATURES}) frame statistics, got "
+                f"{frame_stats.shape}"
+            )
+        regs = blend_regressors(source, restored, self.config)
+        w = self.weights(blend_features(frame_stats, regs, self.config.band_side))
+        return combine(restored, regs, w.astype(np.float32)), w
+
+    # ---- files --------------------------------------------------------------------------------
+    def save(self, folder: str | Path) -> Path:
+        """Write ``blend.json`` and ``blend.safetensors`` into ``folder``."""
+        from flowdec.checkpoint import save_head
+
+        return save_head(folder, BLEND_FILES, self.net, self.config.to_dict(), self.record)
+
+    @classmethod
+    def load(cls, folder: str | Path, root: str | Path | None = None) -> InputBlend:
+        """Read a folder written by :meth:`save`; every file must lie inside ``root`` (default
+        ``folder``).
+
+        Raises:
+            CheckpointError: a file is missing, corrupt, mismatched or non-finite, or the config
+                is invalid (the message names it).
+        """
+        from flowdec.checkpoint import read_head
+
+        def build(entry: dict) -> tuple[BlendConfig, BlendNet]:
+            config = BlendConfig.from_dict(entry, saved=True)
+            return config, BlendNet(config.hidden)
+
+        config, net, record = read_head(folder, BLEND_FILES, build, root)
+        return cls(net, config, record)

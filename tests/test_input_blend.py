@@ -1,0 +1,224 @@
+"""The input blend: its bands, its files, its fit, FlowDec using it, and `flowdec fit-blend`."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from flowdec.errors import CheckpointError, ConfigError, FrameError
+from flowdec.filter import CONFIG_FILE, FlowDec, FlowDecConfig
+from flowdec.input_blend import (
+    BLEND_SUBDIR,
+    NUM_FEATURES,
+    NUM_TERMS,
+    WEIGHTS_NAME,
+    BlendConfig,
+    BlendNet,
+    InputBlend,
+    blend_features,
+    blend_regressors,
+    combine,
+)
+from flowdec.training.fit_blend import blend_training_set, fit_blend
+from flowdec.veil import frame_features
+from tests.test_veil import smooth_frames, tiny_parts
+
+
+def textured(n: int, side: int = 32, seed: int = 0) -> np.ndarray:
+    """Smooth frames with fine stripes: detail that a blur takes away."""
+    base = smooth_frames(n, side, seed).astype(np.float32)
+    stripes = 40 * (np.indices((side, side))[1] % 4 < 2)[None, ..., None]
+    return np.clip(base + stripes, 0, 255).astype(np.uint8)
+
+
+def blurred(frames: np.ndarray) -> np.ndarray:
+    return np.stack([cv2.GaussianBlur(f, (0, 0), 1.5) for f in frames])
+
+
+def crafted(logits: list[float], hidden: int = 8, band_side: int = 32) -> InputBlend:
+    """A blend whose weights are sigmoid(logits) whatever the frame."""
+    net = BlendNet(hidden)
+    with torch.no_grad():
+        net.mlp[-1].bias.copy_(torch.tensor(logits))
+    return InputBlend(net, BlendConfig(hidden=hidden, band_side=band_side))
+
+
+@pytest.mark.parametrize("shape", [(32, 32), (48, 80)])
+def test_the_three_bands_add_up_to_the_difference_and_the_weights_span_restored_to_source(shape):
+    src = textured(3, side=max(shape))[:, : shape[0], : shape[1]].copy()
+    res = blurred(src)
+    regs = blend_regressors(src, res, BlendConfig(band_side=32))
+    assert regs.shape == (3, NUM_TERMS, *shape, 3) and regs.dtype == np.float32
+    d = src.astype(np.float32) - res.astype(np.float32)
+    np.testing.assert_allclose(regs[:, :3].sum(axis=1), d, atol=1e-3)
+    assert np.abs(regs[:, 0]).mean() > np.abs(regs[:, 2]).mean()  # the stripes are fine detail
+    back = combine(res, regs, np.tile(np.float32([1, 1, 1, 0]), (3, 1)))
+    assert np.abs(back.astype(int) - src).max() <= 1
+    assert np.array_equal(combine(res, regs, np.zeros((3, NUM_TERMS), np.float32)), res)
+
+
+def test_the_smooth_term_sees_block_edges_and_nothing_on_a_flat_frame():
+    flat = np.full((1, 32, 32, 3), 120, np.uint8)
+    blocks = np.kron(np.random.default_rng(0).integers(100, 140, (4, 4)), np.ones((8, 8)))
+    blocky = np.repeat(blocks[None, ..., None], 3, axis=3).astype(np.uint8)
+    cfg = BlendConfig(band_side=32)
+    assert np.abs(blend_regressors(flat, flat, cfg)[:, 3]).max() < 1e-3
+    assert np.abs(blend_regressors(blocky, blocky, cfg)[:, 3]).mean() > 0.3
+
+
+def test_bad_frames_and_settings_get_typed_errors():
+    f = textured(2)
+    with pytest.raises(FrameError, match="differ"):
+        blend_regressors(f, f[:, :16], BlendConfig())
+    with pytest.raises(FrameError, match="uint8 restored"):
+        blend_regressors(f, f.astype(np.float32), BlendConfig())
+    with pytest.raises(FrameError, match="frame statistics"):
+        crafted([0, 0, 0, 0])(f, f, np.zeros((2, 5), np.float32))
+    for bad in ({"band_sigma": 0.0}, {"bilateral_diameter": 40}, {"band_side": 4}):
+        with pytest.raises(ConfigError):
+            BlendConfig(**bad)
+
+
+def test_blend_files_round_trip_and_bad_ones_are_checkpoint_errors(tmp_path):
+    blend = crafted([1.0, -1.0, 2.0, 0.5])
+    blend.record = {"protocol": "family-aware"}
+    blend.save(tmp_path / "b")
+    back = InputBlend.load(tmp_path / "b")
+    feats = np.random.default_rng(0).normal(size=(3, NUM_FEATURES)).astype(np.float32)
+    np.testing.assert_allclose(back.weights(feats), blend.weights(feats), atol=1e-6)
+    assert back.record == {"protocol": "family-aware"} and back.config == blend.config
+    (tmp_path / "b" / WEIGHTS_NAME).write_bytes(b"junk")
+    with pytest.raises(CheckpointError):
+        InputBlend.load(tmp_path / "b")
+    with pytest.raises(CheckpointError, match="outside"):
+        InputBlend.load(tmp_path / "b", root=tmp_path / "elsewhere")
+
+
+def synthetic_set(n: int = 96, pixels: int = 256, seed: int = 0) -> dict[str, np.ndarray]:
+    """A restoration that blurs every frame; half the sources are clean (give the detail back),
+    half carry heavy noise (keep the restoration)."""
+    rng = np.random.default_rng(seed)
+    clean = textured(n, seed=seed)
+    noisy = np.clip(clean + rng.normal(0, 40, clean.shape), 0, 255).astype(np.uint8)
+    branch = np.arange(n) % 2
+    src = np.where(branch[:, None, None, None] == 1, noisy, clean)
+    res = blurred(clean)
+    cfg = BlendConfig(band_side=32)
+    regs = blend_regressors(src, res, cfg)
+    idx = rng.integers(0, 32 * 32, (n, pixels))
+    flat = regs.reshape(n, NUM_TERMS, -1, 3)
+    err = (clean.astype(np.float32) - res).reshape(n, -1, 3)
+    return {
+        "features": blend_features(frame_features(src), regs, cfg.band_side),
+        "regressors": np.take_along_axis(flat, idx[:, None, :, None], 2).transpose(0, 2, 1, 3),
+        "errors": np.take_along_axis(err, idx[..., None], 1),
+        "branches": branch,
+        "branch_names": np.asarray(["clean", "noise"]),
+    }
+
+
+def test_the_fit_gives_detail_back_to_clean_frames_and_keeps_noise_out():
+    data = synthetic_set()
+    blend = fit_blend(data, BlendConfig(hidden=16, band_side=32), epochs=60, lr=5e-3,
+                      batch_size=32, val_share=0.25, progress=False)  # fmt: skip
+    held = blend.record["held_back"]
+    assert held["clean"]["psnr_blend"] > held["clean"]["psnr_restored"] + 5
+    assert held["noise"]["psnr_blend"] > held["noise"]["psnr_restored"] - 0.2
+    w_clean, w_noise = held["clean"]["median_weights"], held["noise"]["median_weights"]
+    assert w_clean["high"] > w_noise["high"] + 0.4 and w_noise["high"] < 0.3
+    with pytest.raises(ConfigError):
+        fit_blend(data, epochs=0)
+
+
+def test_the_training_set_pairs_each_restoration_with_its_clean_frame():
+    codec, net, cents = tiny_parts()
+    fd = FlowDec(codec, net, cents, FlowDecConfig(steps=2, w_theta=1.0, temporal_filter=False))
+    frames = textured(6)
+    data = blend_training_set(fd, frames, "held-out", variants=1, pixels=32, chunk=4,
+                              config=BlendConfig(band_side=32), progress=False)  # fmt: skip
+    assert data["features"].shape == (12, NUM_FEATURES)
+    assert data["regressors"].shape == (12, 32, NUM_TERMS, 3)
+    assert data["errors"].shape == (12, 32, 3)
+    assert list(data["branch_names"]) == ["clean", "gaussian_noise", "pixmix", "simsiam"]
+    assert np.all(data["branches"][6:] == 0)  # the clean copies come last
+    # a clean copy's source is the frame itself: the three bands sum to clean - restored
+    np.testing.assert_allclose(
+        data["regressors"][6:, :, :3].astype(np.float32).sum(axis=2),
+        data["errors"][6:].astype(np.float32), atol=0.2,
+    )  # fmt: skip
+    again = blend_training_set(fd, frames, "held-out", variants=1, pixels=32, chunk=4,
+                               config=BlendConfig(band_side=32), progress=False)  # fmt: skip
+    np.testing.assert_allclose(
+        again["errors"].astype(np.float32), data["errors"].astype(np.float32), atol=1.0
+    )
+    with pytest.raises(ConfigError, match="family settings"):
+        blend_training_set(fd, frames, "held-out", family={"p_snow": 0.5}, progress=False)
+
+
+def test_flowdec_blends_after_decoding_records_the_weights_and_saves_and_loads_it(tmp_path):
+    codec, net, cents = tiny_parts()
+    cfg = FlowDecConfig(steps=2, w_theta=1.0, input_blend=True)
+    with pytest.raises(ConfigError, match="input_blend needs a fitted InputBlend"):
+        FlowDec(codec, net, cents, cfg)
+    to_source = FlowDec(codec, net, cents, cfg, blend=crafted([9.0, 9.0, 9.0, -9.0]))
+    none = FlowDec(codec, net, cents, cfg, blend=crafted([-30.0] * 4))
+    plain = FlowDec(codec, net, cents, cfg.replace(input_blend=False))
+    f = textured(2)
+    out = to_source.decorrupt(f[0])
+    assert np.abs(out.astype(int) - f[0]).max() <= 1  # all of the encoded frame came back
+    assert to_source.last_stats.blend_weights[0] > 0.99
+    assert to_source.last_stats.blend_weights[3] < 0.01
+    assert np.array_equal(none.decorrupt(f[0]), plain.decorrupt(f[0]))
+    assert plain.last_stats.blend_weights is None and "input_blend=True" in repr(to_source)
+    to_source.save_pretrained(tmp_path / "m")
+    loaded = FlowDec.from_pretrained(tmp_path / "m")
+    assert loaded.blend is not None and any(BLEND_SUBDIR in p for p in loaded.checkpoint_files)
+    assert FlowDec.from_pretrained(tmp_path / "m", input_blend=False).blend is None
+    plain.save_pretrained(tmp_path / "p")
+    meta = json.loads((tmp_path / "p" / CONFIG_FILE).read_text())
+    assert meta["flowdec"]["input_blend"] is False
+    with pytest.raises(CheckpointError, match="no blend/ folder"):
+        FlowDec.from_pretrained(tmp_path / "p", input_blend=True)
+
+
+def test_flowdec_blends_at_a_frame_size_other_than_the_working_one():
+    codec, net, cents = tiny_parts()
+    cfg = FlowDecConfig(steps=2, w_theta=1.0, input_blend=True)
+    fd = FlowDec(codec, net, cents, cfg, blend=crafted([9.0, 9.0, 9.0, -9.0]))
+    f = textured(1, side=48)[0]
+    assert np.abs(fd.decorrupt(f).astype(int) - f).max() <= 1
+
+
+def test_fit_blend_command_uses_the_folder_protocol_and_switches_the_blend_on(
+    tmp_path, monkeypatch, capsys
+):
+    from flowdec import cli
+    from flowdec.training import frames as frame_sources
+
+    codec, net, cents = tiny_parts()
+    FlowDec(codec, net, cents, FlowDecConfig(steps=2, w_theta=1.0)).save_pretrained(tmp_path / "m")
+    argv = ["fit-blend", "--model", str(tmp_path / "m"), "--data", "A", "B", "--frames", "8",
+            "4", "--variants", "1", "--epochs", "2", "--pixels", "16", "--threads", "1",
+            "--backend", "torch", "--hidden", "8", "--no-progress"]  # fmt: skip
+    assert cli.main(argv) != 0
+    assert "no training.json" in capsys.readouterr().err
+    (tmp_path / "m" / "training.json").write_text(json.dumps({"steps": 1}))  # before protocols
+    assert cli.main([*argv, "--family-set", "p_snow=0.5"]) != 0
+    assert "does not apply" in capsys.readouterr().err
+    seen = []
+
+    def fake_frames(directory, max_frames=None, seed=0, progress=True):
+        seen.append((directory, max_frames))
+        side = 32 if directory == "A" else 48
+        return textured(max_frames, side=side, seed=seed)
+
+    monkeypatch.setattr(frame_sources, "collected_frames", fake_frames)
+    assert cli.main(argv) == 0
+    assert seen == [("A", 8), ("B", 4)]
+    meta = json.loads((tmp_path / "m" / CONFIG_FILE).read_text())
+    record = meta["extra"]["input_blend"]
+    assert meta["flowdec"]["input_blend"] is True and record["protocol"] == "held-out"
+    assert record["rows"] == (8 + 4) * 2 and record["frames"] == [8, 4]
+    assert FlowDec.from_pretrained(tmp_path / "m").blend is not None
