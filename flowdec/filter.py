@@ -831,7 +831,8 @@ class FlowDec(MultiStreamDecorruptor):
         actions: Sequence[AtomicAction | None],
         stream_ids: Sequence[Hashable] | None,
     ) -> BatchResult:
-        originals, gains, gates, frame_stats = self.prepare(self._check_frames(frames))
+        raw = self._check_frames(frames)
+        originals, gains, gates, frame_stats = self.prepare(raw)
         b = originals.shape[0]
         if stream_ids is None:
             stream_ids = list(range(b))
@@ -850,7 +851,7 @@ class FlowDec(MultiStreamDecorruptor):
                 out = path.from_working(out, originals)
             weights = None
             if self.blend is not None:
-                out, weights = self.blend(originals, out, frame_stats)
+                out, weights = self.blend(originals, out, frame_stats, raw, gains, gates)
         except BaseException:  # the frames never reached anyone: forget them again
             for s, state in before.items():
                 if state is None:

@@ -10,16 +10,20 @@ Under noise the input's coarse band is worth keeping (+0.4 dB), under snow nothi
 So, after decoding and the return to the agent's size, the output becomes
 
     out = restored + w_low * low(d) + w_mid * mid(d) + w_high * high(d) + w_smooth * high(s)
+          + w_raw * (raw - source)
 
 with ``d = source - restored`` (``source``: the frame as it was encoded, after canonicalisation
-and the veil correction), ``s = bilateral(source) - source`` (an edge-keeping smoothing that
-takes JPEG's block edges and ringing down) and three Gaussian bands split at ``band_sigma`` and
-``band_sigma`` + ``coarse_sigma`` (working-size pixels; the split is computed at the working
-size, the finest band keeps everything above it at the agent's size). The four weights lie in
-[0, 1] and are predicted per frame by a small MLP (:class:`BlendNet`) from the veil's 72 frame
-statistics of the canonicalised frame (:func:`flowdec.veil.frame_features`), the log energy of
-each of the four regressors and the frame's size. All weights 0 is the restoration itself, all
-of ``w_low``, ``w_mid``, ``w_high`` 1 (and ``w_smooth`` 0) is the source frame.
+and the veil correction; ``raw``: the frame as the agent gave it), ``s = bilateral(source) -
+source`` (an edge-keeping smoothing that takes JPEG's block edges and ringing down) and three
+Gaussian bands split at ``band_sigma`` and ``band_sigma`` + ``coarse_sigma`` (working-size
+pixels; the split is computed at the working size, the finest band keeps everything above it at
+the agent's size). The last term takes back a share of the canonicalisation, which a JPEG frame
+does not need (it stretched them 0.2 dB below their input on 128 unseen pairs). The five
+weights lie in [0, 1] and are predicted per frame by a small MLP (:class:`BlendNet`) from the
+veil's 72 frame statistics of the canonicalised frame (:func:`flowdec.veil.frame_features`),
+the log energy of each regressor, the frame's size, the contrast gain and the veil gate. All
+weights 0 is the restoration itself; ``w_low``, ``w_mid``, ``w_high`` 1 is the encoded frame;
+``w_raw`` 1 as well is the agent's frame.
 
 Fitting (:mod:`flowdec.training.fit_blend`, ``flowdec fit-blend``) uses the model folder's own
 training protocol (held-out or family-aware corruptions, never the evaluation code) and that
@@ -45,10 +49,11 @@ from flowdec.errors import ConfigError, FrameError
 from flowdec.veil import NUM_FEATURES as NUM_FRAME_FEATURES
 
 #: the regressors, in the order of the weights
-BLEND_TERMS: tuple[str, ...] = ("low", "mid", "high", "smooth")
+BLEND_TERMS: tuple[str, ...] = ("low", "mid", "high", "smooth", "raw")
 NUM_TERMS = len(BLEND_TERMS)
-#: MLP inputs: frame statistics, regressor log energies, log(frame side / working side)
-NUM_FEATURES = NUM_FRAME_FEATURES + NUM_TERMS + 1
+#: MLP inputs: frame statistics, regressor log energies, log(frame side / working side),
+#: log contrast gain, veil gate
+NUM_FEATURES = NUM_FRAME_FEATURES + NUM_TERMS + 3
 #: folder of the input blend inside a FlowDec model folder
 BLEND_SUBDIR = "blend"
 CONFIG_NAME = "blend.json"
@@ -95,7 +100,7 @@ class BlendConfig(ConfigBase):
 
 
 class BlendNet(nn.Module):
-    """Normalised features (B, :data:`NUM_FEATURES`) -> (B, 4) weight logits; starts near the
+    """Normalised features (B, :data:`NUM_FEATURES`) -> (B, 5) weight logits; starts near the
     restoration itself (weights sigmoid(-3) = 0.05)."""
 
     def __init__(self, hidden: int = 64) -> None:
@@ -116,16 +121,17 @@ class BlendNet(nn.Module):
         return self.mlp((features - self.feature_mean) / self.feature_std)
 
 
-def _check_pair(source: np.ndarray, restored: np.ndarray) -> None:
-    for name, x in (("source", source), ("restored", restored)):
+def _check_frames(source: np.ndarray, restored: np.ndarray, raw: np.ndarray) -> None:
+    for name, x in (("source", source), ("restored", restored), ("raw", raw)):
         if not (
             isinstance(x, np.ndarray) and x.dtype == np.uint8 and x.ndim == 4 and x.shape[-1] == 3
         ):
             got = getattr(x, "shape", None), getattr(x, "dtype", type(x).__name__)
             raise FrameError(f"input blend needs (B, H, W, 3) uint8 {name} frames, got {got}")
-    if source.shape != restored.shape:
+    if not source.shape == restored.shape == raw.shape:
         raise FrameError(
-            f"input blend: source {source.shape} and restored {restored.shape} frames differ"
+            f"input blend: source {source.shape}, restored {restored.shape} and raw {raw.shape} "
+            "frames differ"
         )
 
 
@@ -147,10 +153,14 @@ def _split(x: np.ndarray, side: int, sigmas: tuple[float, ...]) -> list[np.ndarr
     return [x - ups[0], *(ups[k] - ups[k + 1] for k in range(len(ups) - 1)), ups[-1]]
 
 
-def blend_regressors(source: np.ndarray, restored: np.ndarray, config: BlendConfig) -> np.ndarray:
-    """(B, H, W, 3) uint8 source and restored frames -> (B, 4, H, W, 3) float32 regressors
-    (0-255 units), in the order of :data:`BLEND_TERMS`."""
-    _check_pair(source, restored)
+def blend_regressors(
+    source: np.ndarray, restored: np.ndarray, config: BlendConfig, raw: np.ndarray | None = None
+) -> np.ndarray:
+    """(B, H, W, 3) uint8 encoded (``source``), ``restored`` and agent's (``raw``, default
+    ``source``) frames -> (B, 5, H, W, 3) float32 regressors (0-255 units), in the order of
+    :data:`BLEND_TERMS`."""
+    raw = source if raw is None else raw
+    _check_frames(source, restored, raw)
     c = config
     out = np.empty((len(source), NUM_TERMS, *source.shape[1:]), dtype=np.float32)
     for i, (x, y) in enumerate(zip(source, restored, strict=True)):
@@ -160,18 +170,30 @@ def blend_regressors(source: np.ndarray, restored: np.ndarray, config: BlendConf
             x, c.bilateral_diameter, c.bilateral_sigma_color, c.bilateral_sigma_space
         ).astype(np.float32)
         out[i, 3] = _split(smooth - xf, c.band_side, (c.band_sigma,))[0]
+        out[i, 4] = raw[i].astype(np.float32) - xf
     return out
 
 
-def blend_features(frame_stats: np.ndarray, regressors: np.ndarray, band_side: int) -> np.ndarray:
-    """(B, 72) frame statistics and (B, 4, H, W, 3) regressors -> (B, :data:`NUM_FEATURES`)."""
+def blend_features(
+    frame_stats: np.ndarray,
+    regressors: np.ndarray,
+    band_side: int,
+    gains: np.ndarray | None = None,
+    gates: np.ndarray | None = None,
+) -> np.ndarray:
+    """(B, 72) frame statistics, (B, 5, H, W, 3) regressors, (B,) contrast gains (default 1)
+    and veil gates (default 0) -> (B, :data:`NUM_FEATURES`)."""
+    n = len(frame_stats)
+    gains = np.ones(n) if gains is None else np.asarray(gains, dtype=np.float64)
+    gates = np.zeros(n) if gates is None else np.asarray(gates, dtype=np.float64)
     energy = np.log1p((regressors.astype(np.float64) ** 2).mean(axis=(2, 3, 4)))
-    side = np.full((len(frame_stats), 1), np.log(min(regressors.shape[2:4]) / band_side))
-    return np.concatenate([frame_stats, energy, side], axis=1).astype(np.float32)
+    side = np.full((n, 1), np.log(min(regressors.shape[2:4]) / band_side))
+    extra = np.stack([np.log(np.maximum(gains, 1e-6)), gates], axis=1)
+    return np.concatenate([frame_stats, energy, side, extra], axis=1).astype(np.float32)
 
 
 def combine(restored: np.ndarray, regressors: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """(B, H, W, 3) uint8 + sum_k weights (B, 4) * regressors (B, 4, H, W, 3) -> uint8."""
+    """(B, H, W, 3) uint8 + sum_k weights (B, 5) * regressors (B, 5, H, W, 3) -> uint8."""
     out = restored.astype(np.float32) + np.einsum("bk,bkhwc->bhwc", weights, regressors)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
@@ -192,28 +214,36 @@ class InputBlend:
 
     @torch.no_grad()
     def weights(self, features: np.ndarray) -> np.ndarray:
-        """(B, :data:`NUM_FEATURES`) -> (B, 4) weights in [0, 1]."""
+        """(B, :data:`NUM_FEATURES`) -> (B, 5) weights in [0, 1]."""
         return torch.sigmoid(self.net(torch.from_numpy(features))).double().numpy()
 
     def __call__(
-        self, source: np.ndarray, restored: np.ndarray, frame_stats: np.ndarray
+        self,
+        source: np.ndarray,
+        restored: np.ndarray,
+        frame_stats: np.ndarray,
+        raw: np.ndarray | None = None,
+        gains: np.ndarray | None = None,
+        gates: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Blend (B, H, W, 3) uint8 ``source`` frames into their ``restored`` versions.
+        """Blend (B, H, W, 3) uint8 encoded (``source``) and agent's (``raw``) frames into their
+        ``restored`` versions.
 
         Args:
             frame_stats: (B, 72) :func:`flowdec.veil.frame_features` of the canonicalised
                 frames (before the veil correction), as in fitting.
+            gains, gates: (B,) contrast gains and veil gates of :meth:`FlowDec.prepare`.
 
         Returns:
-            (frames (B, H, W, 3) uint8, weights (B, 4) in the order of :data:`BLEND_TERMS`).
+            (frames (B, H, W, 3) uint8, weights (B, 5) in the order of :data:`BLEND_TERMS`).
         """
         if frame_stats.shape != (len(source), NUM_FRAME_FEATURES):
             raise FrameError(
                 f"input blend needs ({len(source)}, {NUM_FRAME_FEATURES}) frame statistics, got "
                 f"{frame_stats.shape}"
             )
-        regs = blend_regressors(source, restored, self.config)
-        w = self.weights(blend_features(frame_stats, regs, self.config.band_side))
+        regs = blend_regressors(source, restored, self.config, raw)
+        w = self.weights(blend_features(frame_stats, regs, self.config.band_side, gains, gates))
         return combine(restored, regs, w.astype(np.float32)), w
 
     # ---- files --------------------------------------------------------------------------------

@@ -54,9 +54,14 @@ def test_the_three_bands_add_up_to_the_difference_and_the_weights_span_restored_
     d = src.astype(np.float32) - res.astype(np.float32)
     np.testing.assert_allclose(regs[:, :3].sum(axis=1), d, atol=1e-3)
     assert np.abs(regs[:, 0]).mean() > np.abs(regs[:, 2]).mean()  # the stripes are fine detail
-    back = combine(res, regs, np.tile(np.float32([1, 1, 1, 0]), (3, 1)))
+    back = combine(res, regs, np.tile(np.float32([1, 1, 1, 0, 0]), (3, 1)))
     assert np.abs(back.astype(int) - src).max() <= 1
     assert np.array_equal(combine(res, regs, np.zeros((3, NUM_TERMS), np.float32)), res)
+    assert np.abs(regs[:, 4]).max() == 0  # no raw frame: the raw term is zero
+    raw = np.clip(src.astype(int) + 30, 0, 255).astype(np.uint8)
+    regs = blend_regressors(src, res, BlendConfig(band_side=32), raw=raw)
+    back = combine(res, regs, np.ones((3, NUM_TERMS), np.float32) * np.float32([1, 1, 1, 0, 1]))
+    assert np.abs(back.astype(int) - raw).max() <= 1  # all of the raw frame
 
 
 def test_the_smooth_term_sees_block_edges_and_nothing_on_a_flat_frame():
@@ -74,15 +79,17 @@ def test_bad_frames_and_settings_get_typed_errors():
         blend_regressors(f, f[:, :16], BlendConfig())
     with pytest.raises(FrameError, match="uint8 restored"):
         blend_regressors(f, f.astype(np.float32), BlendConfig())
+    with pytest.raises(FrameError, match="raw"):
+        blend_regressors(f, f, BlendConfig(), raw=f[:1])
     with pytest.raises(FrameError, match="frame statistics"):
-        crafted([0, 0, 0, 0])(f, f, np.zeros((2, 5), np.float32))
+        crafted([0, 0, 0, 0, 0])(f, f, np.zeros((2, 5), np.float32))
     for bad in ({"band_sigma": 0.0}, {"bilateral_diameter": 40}, {"band_side": 4}):
         with pytest.raises(ConfigError):
             BlendConfig(**bad)
 
 
 def test_blend_files_round_trip_and_bad_ones_are_checkpoint_errors(tmp_path):
-    blend = crafted([1.0, -1.0, 2.0, 0.5])
+    blend = crafted([1.0, -1.0, 2.0, 0.5, -0.5])
     blend.record = {"protocol": "family-aware"}
     blend.save(tmp_path / "b")
     back = InputBlend.load(tmp_path / "b")
@@ -143,7 +150,8 @@ def test_the_training_set_pairs_each_restoration_with_its_clean_frame():
     assert data["errors"].shape == (12, 32, 3)
     assert list(data["branch_names"]) == ["clean", "gaussian_noise", "pixmix", "simsiam"]
     assert np.all(data["branches"][6:] == 0)  # the clean copies come last
-    # a clean copy's source is the frame itself: the three bands sum to clean - restored
+    # a clean copy's source is the frame itself (no canonicalisation in this model): the three
+    # bands sum to clean - restored
     np.testing.assert_allclose(
         data["regressors"][6:, :, :3].astype(np.float32).sum(axis=2),
         data["errors"][6:].astype(np.float32), atol=0.2,
@@ -162,8 +170,8 @@ def test_flowdec_blends_after_decoding_records_the_weights_and_saves_and_loads_i
     cfg = FlowDecConfig(steps=2, w_theta=1.0, input_blend=True)
     with pytest.raises(ConfigError, match="input_blend needs a fitted InputBlend"):
         FlowDec(codec, net, cents, cfg)
-    to_source = FlowDec(codec, net, cents, cfg, blend=crafted([9.0, 9.0, 9.0, -9.0]))
-    none = FlowDec(codec, net, cents, cfg, blend=crafted([-30.0] * 4))
+    to_source = FlowDec(codec, net, cents, cfg, blend=crafted([9.0, 9.0, 9.0, -9.0, 9.0]))
+    none = FlowDec(codec, net, cents, cfg, blend=crafted([-30.0] * 5))
     plain = FlowDec(codec, net, cents, cfg.replace(input_blend=False))
     f = textured(2)
     out = to_source.decorrupt(f[0])
@@ -172,6 +180,15 @@ def test_flowdec_blends_after_decoding_records_the_weights_and_saves_and_loads_i
     assert to_source.last_stats.blend_weights[3] < 0.01
     assert np.array_equal(none.decorrupt(f[0]), plain.decorrupt(f[0]))
     assert plain.last_stats.blend_weights is None and "input_blend=True" in repr(to_source)
+    # a squeezed frame is stretched before encoding: the raw term decides which one comes back
+    squeezed = (f[0] * 0.25 + 100).astype(np.uint8)
+    for raw_logit, back_to in ((-9.0, "stretched"), (9.0, "raw")):
+        fd = FlowDec(codec, net, cents, cfg.replace(canonicalise="contrast"),
+                     blend=crafted([9.0, 9.0, 9.0, -9.0, raw_logit]))  # fmt: skip
+        stretched = fd.canonicalise(squeezed[None])[0][0]
+        assert np.abs(stretched.astype(int) - squeezed).mean() > 4
+        want = stretched if back_to == "stretched" else squeezed
+        assert np.abs(fd.decorrupt(squeezed).astype(int) - want).max() <= 1
     to_source.save_pretrained(tmp_path / "m")
     loaded = FlowDec.from_pretrained(tmp_path / "m")
     assert loaded.blend is not None and any(BLEND_SUBDIR in p for p in loaded.checkpoint_files)
@@ -186,7 +203,7 @@ def test_flowdec_blends_after_decoding_records_the_weights_and_saves_and_loads_i
 def test_flowdec_blends_at_a_frame_size_other_than_the_working_one():
     codec, net, cents = tiny_parts()
     cfg = FlowDecConfig(steps=2, w_theta=1.0, input_blend=True)
-    fd = FlowDec(codec, net, cents, cfg, blend=crafted([9.0, 9.0, 9.0, -9.0]))
+    fd = FlowDec(codec, net, cents, cfg, blend=crafted([9.0, 9.0, 9.0, -9.0, 9.0]))
     f = textured(1, side=48)[0]
     assert np.abs(fd.decorrupt(f).astype(int) - f).max() <= 1
 

@@ -83,7 +83,7 @@ def blend_training_set(
         pixels: pixels sampled per frame for the loss.
 
     Returns:
-        ``features`` (M, F) float32, ``regressors`` (M, pixels, 4, 3) float16, ``errors``
+        ``features`` (M, F) float32, ``regressors`` (M, pixels, 5, 3) float16, ``errors``
         (M, pixels, 3) float16 (clean minus restored, 0-255 units), ``branches`` (M,) int64
         (indices into ``branch_names``; 0 is clean) and ``branch_names``, ``M = N (variants+1)``.
     """
@@ -115,11 +115,11 @@ def blend_training_set(
         ids = list(range(len(clean)))
         fd.reset_streams(ids, seeds=independent_seeds(seed, [k * chunk + j for j in ids]))
         restored = fd.restore_batch(seen, [None] * len(ids), ids).frames
-        source, _, _, stats = fd.prepare(seen)
+        source, gains, gates, stats = fd.prepare(seen)
         if stats is None:  # neither veil nor blend on: the statistics the blend will read
             stats = frame_features(source)
-        r = blend_regressors(source, restored, config)
-        feats.append(blend_features(stats, r, config.band_side))
+        r = blend_regressors(source, restored, config, raw=seen)
+        feats.append(blend_features(stats, r, config.band_side, gains, gates))
         idx = rng.integers(0, h * w, (len(clean), pixels))
         flat = r.reshape(len(clean), NUM_TERMS, h * w, 3)
         regs.append(
@@ -150,7 +150,8 @@ def _blended_error(weights: torch.Tensor, regs: torch.Tensor, errs: torch.Tensor
 
 
 def _psnr(mse: np.ndarray) -> float:
-    return float(10 * np.log10(255.0**2 / max(float(np.mean(mse)), 1e-10)))
+    """Mean per-row PSNR (dB, capped at 100 as in ``benchmarks/quality.py``) of row MSEs."""
+    return float(np.mean(np.minimum(10 * np.log10(255.0**2 / np.maximum(mse, 1e-10)), 100.0)))
 
 
 def fit_blend(
@@ -165,8 +166,10 @@ def fit_blend(
 ) -> InputBlend:
     """Fit an :class:`InputBlend` on :func:`blend_training_set`'s output.
 
-    The record holds, on the held-back rows and per branch, the PSNR of the sampled pixels for
-    the restoration itself, the encoded frame and the fitted blend, and the median weights.
+    The loss is the mean over frames of ``log(1 + MSE)`` (0-255 units), so that every frame's
+    PSNR counts alike. The record holds, on the held-back rows and per branch, the mean PSNR of
+    the sampled pixels for the restoration itself (``psnr_restored``), the agent's frame
+    (``psnr_input``) and the fitted blend, and the median weights.
     """
     if not 0.0 <= val_share < 1.0 or epochs < 1:
         raise ConfigError(f"need 0 <= val_share < 1 and epochs >= 1, got {val_share}, {epochs}")
@@ -189,7 +192,9 @@ def fit_blend(
         for i in range(0, len(order), batch_size):
             j = order[i : i + batch_size]
             w = torch.sigmoid(net(feats[j]))
-            loss = _blended_error(w, regs[j].float(), errs[j].float()).mean() / 255.0**2
+            # the mean log error is the mean PSNR (up to sign and scale): a clean frame's small
+            # error counts as much as a snowed one's large error
+            loss = torch.log1p(_blended_error(w, regs[j].float(), errs[j].float())).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -200,8 +205,8 @@ def fit_blend(
         w = torch.sigmoid(net(feats[rows]))
         r, e = regs[rows].float(), errs[rows].float()
         fitted = _blended_error(w, r, e).numpy()
-        source = torch.tensor([[1.0, 1.0, 1.0, 0.0]]).expand(len(rows), NUM_TERMS)
-        as_source = _blended_error(source, r, e).numpy()
+        agent = torch.tensor([[1.0, 1.0, 1.0, 0.0, 1.0]]).expand(len(rows), NUM_TERMS)
+        as_input = _blended_error(agent, r, e).numpy()
         as_restored = (e**2).mean(dim=(1, 2)).numpy()
     names = [str(x) for x in data["branch_names"]]
     branch = data["branches"][rows.numpy()]
@@ -211,7 +216,7 @@ def fit_blend(
         per_branch[names[b]] = {
             "rows": int(m.sum()),
             "psnr_restored": round(_psnr(as_restored[m]), 2),
-            "psnr_source": round(_psnr(as_source[m]), 2),
+            "psnr_input": round(_psnr(as_input[m]), 2),
             "psnr_blend": round(_psnr(fitted[m]), 2),
             "median_weights": dict(
                 zip(BLEND_TERMS, np.round(np.median(w.numpy()[m], axis=0), 3).tolist(), strict=True)
@@ -229,6 +234,19 @@ def fit_blend(
         "fit_s": round(time.perf_counter() - t0, 1),
     }
     return blend
+
+
+def _read_set(path: Path) -> dict[str, np.ndarray]:
+    """A training set written by ``--set-cache`` (plain arrays, never pickles)."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"cannot read the blend training set {path}: {err}") from None
+    want = {"features", "regressors", "errors", "branches", "branch_names"}
+    if set(data) != want:
+        raise ConfigError(f"{path} holds {sorted(data)}, not a blend training set {sorted(want)}")
+    return data
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -257,6 +275,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="a FamilyCorruptionConfig field (repeatable; family-aware folders only)",
     )
+    p.add_argument(
+        "--set-cache",
+        default=None,
+        help="an .npz file: the training set is read from it when it exists, else built and "
+        "written there (refits with other MLP settings then skip the restorations)",
+    )
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -279,27 +303,31 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--frames gives {len(frames_per)} counts for {len(args.data)} --data")
     config = BlendConfig(hidden=args.hidden)
     wall0 = time.perf_counter()
-    fd = FlowDec.from_pretrained(model, input_blend=False, backend=args.backend)
-    parts = []
-    for k, (folder, count) in enumerate(zip(args.data, frames_per, strict=True)):
-        frames = collected_frames(folder, max_frames=count, seed=args.seed + k)
-        parts.append(
-            blend_training_set(
-                fd,
-                frames,
-                protocol,
-                args.variants,
-                args.seed + 1000 * k,
-                args.pixels,
-                config,
-                family,
-                progress=not args.no_progress,
-            )  # fmt: skip
-        )
-    data = {
-        key: np.concatenate([p[key] for p in parts]) for key in parts[0] if key != "branch_names"
-    }
-    data["branch_names"] = parts[0]["branch_names"]
+    cache = Path(args.set_cache) if args.set_cache else None
+    if cache is not None and cache.is_file():
+        data = _read_set(cache)
+    else:
+        fd = FlowDec.from_pretrained(model, input_blend=False, backend=args.backend)
+        parts = []
+        for k, (folder, count) in enumerate(zip(args.data, frames_per, strict=True)):
+            frames = collected_frames(folder, max_frames=count, seed=args.seed + k)
+            parts.append(
+                blend_training_set(
+                    fd,
+                    frames,
+                    protocol,
+                    args.variants,
+                    args.seed + 1000 * k,
+                    args.pixels,
+                    config,
+                    family,
+                    progress=not args.no_progress,
+                )  # fmt: skip
+            )
+        data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "branch_names"}
+        data["branch_names"] = parts[0]["branch_names"]
+        if cache is not None:
+            np.savez(cache, **data)
     blend = fit_blend(
         data, config, args.epochs, lr=args.lr, seed=args.seed, progress=not args.no_progress
     )
@@ -311,6 +339,7 @@ def run(args: argparse.Namespace) -> int:
             "variants": args.variants,
             "family": family,
             "backend": args.backend,
+            "set_cache": str(cache) if cache is not None else None,
             "wall_s": round(time.perf_counter() - wall0, 1),
             "machine": f"{platform.machine()}, {torch.get_num_threads()} threads",
             "torch": torch.__version__,
@@ -324,8 +353,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"input blend ({protocol}) -> {where}; held-back PSNR of the sampled pixels:")
     for name, row in blend.record["held_back"].items():
         print(
-            f"  {name:>14}: restored {row['psnr_restored']:.2f}, encoded frame "
-            f"{row['psnr_source']:.2f}, blend {row['psnr_blend']:.2f} dB; weights "
+            f"  {name:>14}: restored {row['psnr_restored']:.2f}, input "
+            f"{row['psnr_input']:.2f}, blend {row['psnr_blend']:.2f} dB; weights "
             f"{row['median_weights']}"
         )
     return 0
