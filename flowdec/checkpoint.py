@@ -347,6 +347,43 @@ class HeadFiles:
     what: str
 
 
+class LearnedHead:
+    """A small fitted network with a typed config and a fitting record, saved as one JSON and
+    one safetensors file (the veil correction, the input blend). Subclasses set ``FILES``,
+    ``config_type`` (a :class:`~flowdec.config.ConfigBase` with a ``hidden`` width) and
+    ``net_type`` (built from that width)."""
+
+    FILES: HeadFiles
+    config_type: type
+    net_type: type
+
+    def __init__(self, net: torch.nn.Module, config: Any, record: dict | None = None) -> None:
+        self.net = net.eval()
+        self.config = config
+        self.record = dict(record or {})
+
+    def save(self, folder: str | Path) -> Path:
+        """Write the config file and the weights file into ``folder``."""
+        return save_head(folder, self.FILES, self.net, self.config.to_dict(), self.record)
+
+    @classmethod
+    def load(cls, folder: str | Path, root: str | Path | None = None):
+        """Read a folder written by :meth:`save`; every file must lie inside ``root`` (default
+        ``folder``).
+
+        Raises:
+            CheckpointError: a file is missing, corrupt, mismatched or non-finite, or the config
+                is invalid (the message names it).
+        """
+
+        def build(entry: dict) -> tuple[Any, torch.nn.Module]:
+            config = cls.config_type.from_dict(entry, saved=True)
+            return config, cls.net_type(config.hidden)
+
+        config, net, record = read_head(folder, cls.FILES, build, root)
+        return cls(net, config, record)
+
+
 def save_head(
     folder: str | Path, files: HeadFiles, net: torch.nn.Module, config: dict, record: dict
 ) -> Path:

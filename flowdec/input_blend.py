@@ -36,17 +36,16 @@ A folder holds ``blend.json`` (format, :class:`BlendConfig`, how it was fitted) 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
-from torch import nn
 
-from flowdec.checkpoint import HeadFiles
+from flowdec.checkpoint import HeadFiles, LearnedHead
 from flowdec.config import ConfigBase
 from flowdec.errors import ConfigError, FrameError
 from flowdec.veil import NUM_FEATURES as NUM_FRAME_FEATURES
+from flowdec.veil import FeatureMLP
 
 #: the regressors, in the order of the weights
 BLEND_TERMS: tuple[str, ...] = ("low", "mid", "high", "smooth", "raw")
@@ -99,26 +98,12 @@ class BlendConfig(ConfigBase):
             )
 
 
-class BlendNet(nn.Module):
+class BlendNet(FeatureMLP):
     """Normalised features (B, :data:`NUM_FEATURES`) -> (B, 5) weight logits; starts near the
     restoration itself (weights sigmoid(-3) = 0.05)."""
 
     def __init__(self, hidden: int = 64) -> None:
-        super().__init__()
-        self.register_buffer("feature_mean", torch.zeros(NUM_FEATURES))
-        self.register_buffer("feature_std", torch.ones(NUM_FEATURES))
-        self.mlp = nn.Sequential(
-            nn.Linear(NUM_FEATURES, hidden),
-            nn.SiLU(),
-            nn.Linear(hidden, hidden),
-            nn.SiLU(),
-            nn.Linear(hidden, NUM_TERMS),
-        )
-        nn.init.zeros_(self.mlp[-1].weight)
-        nn.init.constant_(self.mlp[-1].bias, -3.0)
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.mlp((features - self.feature_mean) / self.feature_std)
+        super().__init__(NUM_FEATURES, hidden, NUM_TERMS, bias=-3.0)
 
 
 def _check_frames(source: np.ndarray, restored: np.ndarray, raw: np.ndarray) -> None:
@@ -186,7 +171,8 @@ def blend_features(
     n = len(frame_stats)
     gains = np.ones(n) if gains is None else np.asarray(gains, dtype=np.float64)
     gates = np.zeros(n) if gates is None else np.asarray(gates, dtype=np.float64)
-    energy = np.log1p((regressors.astype(np.float64) ** 2).mean(axis=(2, 3, 4)))
+    flat = regressors.reshape(n, NUM_TERMS, -1)
+    energy = np.log1p(np.einsum("bki,bki->bk", flat, flat).astype(np.float64) / flat.shape[2])
     side = np.full((n, 1), np.log(min(regressors.shape[2:4]) / band_side))
     extra = np.stack([np.log(np.maximum(gains, 1e-6)), gates], axis=1)
     return np.concatenate([frame_stats, energy, side, extra], axis=1).astype(np.float32)
@@ -198,7 +184,7 @@ def combine(restored: np.ndarray, regressors: np.ndarray, weights: np.ndarray) -
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-class InputBlend:
+class InputBlend(LearnedHead):
     """A fitted :class:`BlendNet` and its :class:`BlendConfig` (see the module docstring).
 
     Args:
@@ -207,10 +193,9 @@ class InputBlend:
         record: how it was fitted (saved with it).
     """
 
-    def __init__(self, net: BlendNet, config: BlendConfig, record: dict | None = None) -> None:
-        self.net = net.eval()
-        self.config = config
-        self.record = dict(record or {})
+    FILES = BLEND_FILES
+    config_type = BlendConfig
+    net_type = BlendNet
 
     @torch.no_grad()
     def weights(self, features: np.ndarray) -> np.ndarray:
@@ -245,28 +230,3 @@ class InputBlend:
         regs = blend_regressors(source, restored, self.config, raw)
         w = self.weights(blend_features(frame_stats, regs, self.config.band_side, gains, gates))
         return combine(restored, regs, w.astype(np.float32)), w
-
-    # ---- files --------------------------------------------------------------------------------
-    def save(self, folder: str | Path) -> Path:
-        """Write ``blend.json`` and ``blend.safetensors`` into ``folder``."""
-        from flowdec.checkpoint import save_head
-
-        return save_head(folder, BLEND_FILES, self.net, self.config.to_dict(), self.record)
-
-    @classmethod
-    def load(cls, folder: str | Path, root: str | Path | None = None) -> InputBlend:
-        """Read a folder written by :meth:`save`; every file must lie inside ``root`` (default
-        ``folder``).
-
-        Raises:
-            CheckpointError: a file is missing, corrupt, mismatched or non-finite, or the config
-                is invalid (the message names it).
-        """
-        from flowdec.checkpoint import read_head
-
-        def build(entry: dict) -> tuple[BlendConfig, BlendNet]:
-            config = BlendConfig.from_dict(entry, saved=True)
-            return config, BlendNet(config.hidden)
-
-        config, net, record = read_head(folder, BLEND_FILES, build, root)
-        return cls(net, config, record)

@@ -28,14 +28,13 @@ A folder holds ``veil.json`` (format, :class:`VeilConfig`, how it was fitted) an
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 from torch import nn
 
-from flowdec.checkpoint import HeadFiles
+from flowdec.checkpoint import HeadFiles, LearnedHead
 from flowdec.config import ConfigBase
 from flowdec.errors import ConfigError, FrameError
 
@@ -157,26 +156,35 @@ class VeilConfig(ConfigBase):
             )
 
 
-class VeilNet(nn.Module):
+class FeatureMLP(nn.Module):
+    """Features (B, F), normalised by the fitted ``feature_mean`` / ``feature_std`` buffers ->
+    a two-hidden-layer SiLU MLP -> (B, outputs); the last layer starts with zero weights and a
+    constant ``bias``, so every frame starts at the same output."""
+
+    def __init__(self, num_features: int, hidden: int, outputs: int, bias: float = 0.0) -> None:
+        super().__init__()
+        self.register_buffer("feature_mean", torch.zeros(num_features))
+        self.register_buffer("feature_std", torch.ones(num_features))
+        self.mlp = nn.Sequential(
+            nn.Linear(num_features, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, outputs),
+        )
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.constant_(self.mlp[-1].bias, bias)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.mlp((features - self.feature_mean) / self.feature_std)
+
+
+class VeilNet(FeatureMLP):
     """Normalised frame statistics -> (B, 13): dA (9), b (3), gate logit (1); starts at zero
     (identity map, gate logit 0)."""
 
     def __init__(self, hidden: int = 64) -> None:
-        super().__init__()
-        self.register_buffer("feature_mean", torch.zeros(NUM_FEATURES))
-        self.register_buffer("feature_std", torch.ones(NUM_FEATURES))
-        self.mlp = nn.Sequential(
-            nn.Linear(NUM_FEATURES, hidden),
-            nn.SiLU(),
-            nn.Linear(hidden, hidden),
-            nn.SiLU(),
-            nn.Linear(hidden, NUM_OUTPUTS),
-        )
-        nn.init.zeros_(self.mlp[-1].weight)
-        nn.init.zeros_(self.mlp[-1].bias)
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.mlp((features - self.feature_mean) / self.feature_std)
+        super().__init__(NUM_FEATURES, hidden, NUM_OUTPUTS)
 
 
 def apply_affine(pixels: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
@@ -191,7 +199,7 @@ def blend(pixels: torch.Tensor, params: torch.Tensor, gate: torch.Tensor) -> tor
     return pixels + gate * (apply_affine(pixels, params) - pixels)
 
 
-class VeilCorrector:
+class VeilCorrector(LearnedHead):
     """The gated veil correction of a fitted :class:`VeilNet` (see the module docstring).
 
     Args:
@@ -200,10 +208,9 @@ class VeilCorrector:
         record: how it was fitted (saved with it).
     """
 
-    def __init__(self, net: VeilNet, config: VeilConfig, record: dict | None = None) -> None:
-        self.net = net.eval()
-        self.config = config
-        self.record = dict(record or {})
+    FILES = VEIL_FILES
+    config_type = VeilConfig
+    net_type = VeilNet
 
     def gates(self, params: torch.Tensor) -> torch.Tensor:
         """(B,) share of the correction applied, in [0, 1], from the MLP's outputs (B, 13)."""
@@ -242,28 +249,3 @@ class VeilCorrector:
                 (z * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).numpy().reshape(frames[i].shape)
             )
         return out, gates.double().numpy()
-
-    # ---- files --------------------------------------------------------------------------------
-    def save(self, folder: str | Path) -> Path:
-        """Write ``veil.json`` and ``veil.safetensors`` into ``folder``."""
-        from flowdec.checkpoint import save_head
-
-        return save_head(folder, VEIL_FILES, self.net, self.config.to_dict(), self.record)
-
-    @classmethod
-    def load(cls, folder: str | Path, root: str | Path | None = None) -> VeilCorrector:
-        """Read a folder written by :meth:`save`; every file must lie inside ``root`` (default
-        ``folder``).
-
-        Raises:
-            CheckpointError: a file is missing, corrupt, mismatched or non-finite, or the config
-                is invalid (the message names it).
-        """
-        from flowdec.checkpoint import read_head
-
-        def build(entry: dict) -> tuple[VeilConfig, VeilNet]:
-            config = VeilConfig.from_dict(entry, saved=True)
-            return config, VeilNet(config.hidden)
-
-        config, net, record = read_head(folder, VEIL_FILES, build, root)
-        return cls(net, config, record)

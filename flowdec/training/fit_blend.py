@@ -87,7 +87,7 @@ def blend_training_set(
         (M, pixels, 3) float16 (clean minus restored, 0-255 units), ``branches`` (M,) int64
         (indices into ``branch_names``; 0 is clean) and ``branch_names``, ``M = N (variants+1)``.
     """
-    from flowdec.training.protocols import protocol_corruptor
+    from flowdec.training.protocols import corrupt_frames, protocol_corruptor
 
     if frames.ndim != 4 or frames.dtype != np.uint8 or frames.shape[-1] != 3 or not len(frames):
         raise ConfigError(f"need (N, H, W, 3) uint8 clean frames, got {frames.shape}")
@@ -108,10 +108,7 @@ def blend_training_set(
         if v == variants:  # the clean copy
             seen, branch = clean, np.zeros(len(clean), dtype=np.int64)
         else:
-            x = torch.from_numpy(clean).permute(0, 3, 1, 2).float() / 255.0
-            y = corruptor.corrupt_pair_with_info(x, x, gen)
-            seen = (y.current.permute(0, 2, 3, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
-            branch = y.branch.numpy().astype(np.int64)
+            seen, branch = corrupt_frames(corruptor, clean, gen)
         ids = list(range(len(clean)))
         fd.reset_streams(ids, seeds=independent_seeds(seed, [k * chunk + j for j in ids]))
         restored = fd.restore_batch(seen, [None] * len(ids), ids).frames

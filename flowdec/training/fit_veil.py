@@ -32,6 +32,7 @@ from tqdm import tqdm
 from flowdec.augment_family import FAMILY_BRANCHES, FamilyCorruptionConfig, FamilyCorruptor
 from flowdec.canonical import make_canonicaliser
 from flowdec.errors import ConfigError
+from flowdec.training.protocols import corrupt_frames
 from flowdec.veil import (
     VEIL_SUBDIR,
     VeilConfig,
@@ -85,10 +86,7 @@ def veil_training_set(
         if v == variants:  # the clean copy
             seen, branch = clean, np.zeros(len(clean), dtype=np.int64)
         else:
-            x = torch.from_numpy(clean).permute(0, 3, 1, 2).float() / 255.0
-            y = corruptor.corrupt_pair_with_info(x, x, gen)
-            seen = (y.current.permute(0, 2, 3, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
-            branch = y.branch.numpy().astype(np.int64)
+            seen, branch = corrupt_frames(corruptor, clean, gen)
         seen = canon(seen)[0]
         idx = rng.integers(0, h * w, (len(clean), pixels))[..., None]
         seen_px = np.take_along_axis(seen.reshape(len(clean), -1, 3), idx, axis=1)
