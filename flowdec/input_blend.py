@@ -27,7 +27,8 @@ weights 0 is the restoration itself; ``w_low``, ``w_mid``, ``w_high`` 1 is the e
 
 Fitting (:mod:`flowdec.training.fit_blend`, ``flowdec fit-blend``) uses the model folder's own
 training protocol (held-out or family-aware corruptions, never the evaluation code) and that
-folder's own restorations, minimising the squared error to the clean frame.
+folder's own restorations, minimising the mean over frames of the log squared error to the
+clean frame (so that every frame's PSNR counts alike).
 
 A folder holds ``blend.json`` (format, :class:`BlendConfig`, how it was fitted) and
 ``blend.safetensors`` (the MLP and its feature normalisation).

@@ -127,6 +127,10 @@ def test_replay_matches_a_direct_computation(tmp_path):
     assert unwrapped["reference_actions"] == actions
     assert unwrapped["metrics"]["agreement"] == 1.0 and unwrapped["metrics"]["tv"] == 0.0
     assert "psnr" not in unwrapped["metrics"]  # the agent saw exactly the clean frames
+    # a filter that hands clean frames back unchanged still reports PSNR (capped), so that the
+    # episodes of one arm all carry it (the input blend returns some clean frames exactly)
+    identity = recs[("test_harness_fakes:RecordActions", "clean", ep)]
+    assert identity["metrics"]["psnr"] == 100.0
     # the decisions differ from the executed actions (queued steps): a real teacher forcing
     assert [d["action"] for d in decisions] != actions
     dark = recs[("test_harness_fakes:Darken", "clean", ep)]

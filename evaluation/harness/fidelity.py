@@ -369,7 +369,10 @@ def replay_arm(
         value = _mean(values)
         if value is not None:
             metrics[name] = value
-    if not identical:
+    # an unwrapped arm that saw exactly the clean frames has no PSNR to report; a wrapped arm
+    # always has one (capped, per frame, at PSNR_CAP_DB), even where a filter handed a frame
+    # back unchanged, so every episode of an arm carries the metric alike
+    if wrapped or not identical:
         metrics["psnr"] = float(np.mean(psnrs))
     return {
         "kind": "fidelity",
