@@ -24,8 +24,7 @@ sessions with ``glue_threads=0``: torch keeps ``--threads`` threads between the 
 before that setting existed), ``onnxruntime-no-veil`` (the shipped ONNX settings with the
 model's veil correction off, :mod:`flowdec.veil`: what the correction costs),
 ``onnxruntime-no-blend`` (the same with the input blend off, :mod:`flowdec.input_blend`).
-``torch-frozen``
-(TorchScript graphs) can be added with ``--backends``.
+``torch-frozen`` (TorchScript graphs) can be added with ``--backends``.
 
 Throughput: ``GFLOP`` per call is counted with torch's ``FlopCounterMode`` on the eager
 networks (for ``full``, c1 plus the c3 share of the extra U-Net evaluations; whole frames of

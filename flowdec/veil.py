@@ -178,6 +178,12 @@ class FeatureMLP(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.mlp((features - self.feature_mean) / self.feature_std)
 
+    @torch.no_grad()
+    def fit_normalisation(self, features: torch.Tensor) -> None:
+        """Set the normalisation to the mean and std (floored at 1e-6) of (N, F) features."""
+        self.feature_mean.copy_(features.mean(0))
+        self.feature_std.copy_(features.std(0).clamp_min(1e-6))
+
 
 class VeilNet(FeatureMLP):
     """Normalised frame statistics -> (B, 13): dA (9), b (3), gate logit (1); starts at zero

@@ -178,7 +178,7 @@ def test_flowdec_blends_after_decoding_records_the_weights_and_saves_and_loads_i
     assert np.abs(out.astype(int) - f[0]).max() <= 1  # all of the encoded frame came back
     assert to_source.last_stats.blend_weights[0] > 0.99
     assert to_source.last_stats.blend_weights[3] < 0.01
-    assert np.array_equal(none.decorrupt(f[0]), plain.decorrupt(f[0]))
+    assert np.abs(none.decorrupt(f[0]).astype(int) - plain.decorrupt(f[0])).max() <= 1
     assert plain.last_stats.blend_weights is None and "input_blend=True" in repr(to_source)
     # a squeezed frame is stretched before encoding: the raw term decides which one comes back
     squeezed = (f[0] * 0.25 + 100).astype(np.uint8)

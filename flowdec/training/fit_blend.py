@@ -41,6 +41,7 @@ from flowdec.input_blend import (
     blend_features,
     blend_regressors,
 )
+from flowdec.training.protocols import corrupt_frames, protocol_corruptor
 from flowdec.veil import frame_features
 
 
@@ -87,8 +88,6 @@ def blend_training_set(
         (M, pixels, 3) float16 (clean minus restored, 0-255 units), ``branches`` (M,) int64
         (indices into ``branch_names``; 0 is clean) and ``branch_names``, ``M = N (variants+1)``.
     """
-    from flowdec.training.protocols import corrupt_frames, protocol_corruptor
-
     if frames.ndim != 4 or frames.dtype != np.uint8 or frames.shape[-1] != 3 or not len(frames):
         raise ConfigError(f"need (N, H, W, 3) uint8 clean frames, got {frames.shape}")
     if variants < 1 or pixels < 1:
@@ -176,8 +175,7 @@ def fit_blend(
     regs = torch.from_numpy(data["regressors"])
     errs = torch.from_numpy(data["errors"])
     net = BlendNet(config.hidden)
-    net.feature_mean.copy_(feats.mean(0))
-    net.feature_std.copy_(feats.std(0).clamp_min(1e-6))
+    net.fit_normalisation(feats)
     perm = torch.randperm(len(feats), generator=torch.Generator().manual_seed(seed))
     n_val = int(len(feats) * val_share)
     val, train = perm[:n_val], perm[n_val:]

@@ -137,8 +137,7 @@ def fit_veil(
     veil_rows = np.isin(branches, _VEIL_IDS)
     veiled = torch.from_numpy(veil_rows).float()
     net = VeilNet(hidden)
-    net.feature_mean.copy_(feats.mean(0))
-    net.feature_std.copy_(feats.std(0).clamp_min(1e-6))
+    net.fit_normalisation(feats)
     perm = torch.randperm(len(feats), generator=torch.Generator().manual_seed(seed))
     n_val = int(len(feats) * val_share)
     val, train = perm[:n_val], perm[n_val:]

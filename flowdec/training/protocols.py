@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 from flowdec.augment import CorruptionConfig, TrainingCorruptor
@@ -135,12 +136,12 @@ def with_canonicalisation(corruptor: PairCorruptor, mode: str) -> PairCorruptor:
     return corrupt_pair
 
 
-def corrupt_frames(corruptor, clean, gen: torch.Generator):
+def corrupt_frames(
+    corruptor: TrainingCorruptor | FamilyCorruptor, clean: np.ndarray, gen: torch.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """(N, H, W, 3) uint8 clean frames -> (corrupted uint8 frames, branch per frame (N,) int64)
     through a protocol corruptor's ``corrupt_pair_with_info`` (the frame as its own previous
     frame), rounded to uint8 as a camera would deliver it."""
-    import numpy as np
-
     x = torch.from_numpy(clean).permute(0, 3, 1, 2).float() / 255.0
     y = corruptor.corrupt_pair_with_info(x, x, gen)
     seen = (y.current.permute(0, 2, 3, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
