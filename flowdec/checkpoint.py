@@ -351,7 +351,7 @@ class LearnedHead:
     """A small fitted network with a typed config and a fitting record, saved as one JSON and
     one safetensors file (the veil correction, the input blend). Subclasses set ``FILES``,
     ``config_type`` (a :class:`~flowdec.config.ConfigBase` with a ``hidden`` width) and
-    ``net_type`` (built from that width)."""
+    ``net_type`` (built by :meth:`build_net`, from that width by default)."""
 
     FILES: HeadFiles
     config_type: type
@@ -361,6 +361,11 @@ class LearnedHead:
         self.net = net.eval()
         self.config = config
         self.record = dict(record or {})
+
+    @classmethod
+    def build_net(cls, config: Any) -> torch.nn.Module:
+        """An unfitted network of the shape ``config`` describes."""
+        return cls.net_type(config.hidden)
 
     def save(self, folder: str | Path) -> Path:
         """Write the config file and the weights file into ``folder``."""
@@ -378,7 +383,7 @@ class LearnedHead:
 
         def build(entry: dict) -> tuple[Any, torch.nn.Module]:
             config = cls.config_type.from_dict(entry, saved=True)
-            return config, cls.net_type(config.hidden)
+            return config, cls.build_net(config)
 
         config, net, record = read_head(folder, cls.FILES, build, root)
         return cls(net, config, record)

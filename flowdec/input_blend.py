@@ -21,9 +21,13 @@ the agent's size). The last term takes back a share of the canonicalisation, whi
 does not need (it stretched them 0.2 dB below their input on 128 unseen pairs). The five
 weights lie in [0, 1] and are predicted per frame by a small MLP (:class:`BlendNet`) from the
 veil's 72 frame statistics of the canonicalised frame (:func:`flowdec.veil.frame_features`),
-the log energy of each regressor, the frame's size, the contrast gain and the veil gate. All
-weights 0 is the restoration itself; ``w_low``, ``w_mid``, ``w_high`` 1 is the encoded frame;
-``w_raw`` 1 as well is the agent's frame.
+the log energy of each regressor, the frame's size, the contrast gain and the veil gate, and,
+with ``block_features``, six statistics of the agent's frame's JPEG block grid
+(:func:`block_grid_features`; the veil's statistics are read at 64x64, where the grid is gone).
+All weights 0 is the restoration itself; ``w_low``, ``w_mid``, ``w_high`` 1 is the encoded
+frame; ``w_raw`` 1 as well is the agent's frame. ``terms`` names the regressors a blend may use
+(the others' weights are 0): a held-out blend without ``raw`` cannot learn to undo the contrast
+stretch, which held-out training never shows it a reason to keep.
 
 Fitting (:mod:`flowdec.training.fit_blend`, ``flowdec fit-blend``) uses the model folder's own
 training protocol (held-out or family-aware corruptions, never the evaluation code) and that
@@ -43,7 +47,7 @@ import numpy as np
 import torch
 
 from flowdec.checkpoint import HeadFiles, LearnedHead
-from flowdec.config import ConfigBase
+from flowdec.config import ConfigBase, added_later
 from flowdec.errors import ConfigError, FrameError
 from flowdec.veil import NUM_FEATURES as NUM_FRAME_FEATURES
 from flowdec.veil import FeatureMLP
@@ -52,8 +56,10 @@ from flowdec.veil import FeatureMLP
 BLEND_TERMS: tuple[str, ...] = ("low", "mid", "high", "smooth", "raw")
 NUM_TERMS = len(BLEND_TERMS)
 #: MLP inputs: frame statistics, regressor log energies, log(frame side / working side),
-#: log contrast gain, veil gate
+#: log contrast gain, veil gate (then :data:`NUM_BLOCK_FEATURES` more with ``block_features``)
 NUM_FEATURES = NUM_FRAME_FEATURES + NUM_TERMS + 3
+#: :func:`block_grid_features` per frame
+NUM_BLOCK_FEATURES = 6
 #: folder of the input blend inside a FlowDec model folder
 BLEND_SUBDIR = "blend"
 CONFIG_NAME = "blend.json"
@@ -72,6 +78,10 @@ class BlendConfig(ConfigBase):
         coarse_sigma: sigma of the second blur, between the mid and the low band.
         bilateral_diameter / bilateral_sigma_color / bilateral_sigma_space: the smoothing of
             the ``smooth`` term (:func:`cv2.bilateralFilter` at the agent's size, 0-255 levels).
+        block_features: the MLP also reads :func:`block_grid_features` of the agent's frame
+            (blends fitted before it existed did not).
+        terms: the regressors the blend may use, a subset of :data:`BLEND_TERMS`; the others'
+            weights are 0.
     """
 
     hidden: int = 64
@@ -81,9 +91,16 @@ class BlendConfig(ConfigBase):
     bilateral_diameter: int = 5
     bilateral_sigma_color: float = 25.0
     bilateral_sigma_space: float = 3.0
+    block_features: bool = added_later(False)
+    terms: tuple[str, ...] = added_later(BLEND_TERMS)
 
     def __post_init__(self) -> None:
         self.check_types()
+        unknown = [t for t in self.terms if t not in BLEND_TERMS]
+        if unknown or not self.terms or len(set(self.terms)) != len(self.terms):
+            raise ConfigError(
+                f"blend terms must be distinct names from {BLEND_TERMS}, got {self.terms}"
+            )
         if not 1 <= self.hidden <= 4096:
             raise ConfigError(f"blend hidden width must lie in [1, 4096], got {self.hidden}")
         if self.band_side < 8:
@@ -98,13 +115,23 @@ class BlendConfig(ConfigBase):
                 f"blend bilateral_diameter must lie in [1, 15], got {self.bilateral_diameter}"
             )
 
+    @property
+    def num_features(self) -> int:
+        """The MLP's input width."""
+        return NUM_FEATURES + (NUM_BLOCK_FEATURES if self.block_features else 0)
+
+    @property
+    def term_mask(self) -> np.ndarray:
+        """(5,) float32: 1 for each term in :attr:`terms`, in the order of :data:`BLEND_TERMS`."""
+        return np.float32([t in self.terms for t in BLEND_TERMS])
+
 
 class BlendNet(FeatureMLP):
-    """Normalised features (B, :data:`NUM_FEATURES`) -> (B, 5) weight logits; starts near the
+    """Normalised features (B, ``num_features``) -> (B, 5) weight logits; starts near the
     restoration itself (weights sigmoid(-3) = 0.05)."""
 
-    def __init__(self, hidden: int = 64) -> None:
-        super().__init__(NUM_FEATURES, hidden, NUM_TERMS, bias=-3.0)
+    def __init__(self, hidden: int = 64, num_features: int = NUM_FEATURES) -> None:
+        super().__init__(num_features, hidden, NUM_TERMS, bias=-3.0)
 
 
 def _check_frames(source: np.ndarray, restored: np.ndarray, raw: np.ndarray) -> None:
@@ -160,23 +187,74 @@ def blend_regressors(
     return out
 
 
+def _grid_contrast(channel: np.ndarray, period: int, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """(B, H, W) float32 -> per frame (mean |step| across the ``period`` grid's lines, mean
+    |step| elsewhere) along ``axis`` (1: rows, 2: columns)."""
+    step = np.abs(np.diff(channel, axis=axis))
+    on_grid = (np.arange(step.shape[axis]) + 1) % period == 0
+    if not on_grid.any() or on_grid.all():  # a frame too small to hold a grid line
+        zero = np.zeros(len(channel), dtype=np.float32)
+        return zero, step.mean(axis=(1, 2))
+    take = np.compress
+    return (
+        take(on_grid, step, axis=axis).mean(axis=(1, 2)),
+        take(~on_grid, step, axis=axis).mean(axis=(1, 2)),
+    )
+
+
+def block_grid_features(frames: np.ndarray) -> np.ndarray:
+    """(B, H, W, 3) uint8 agent's frames -> (B, :data:`NUM_BLOCK_FEATURES`) float32: how much
+    larger the steps are across a JPEG block grid than inside its blocks (log ratio), for luma
+    on the 8-pixel grid and chroma on the 16-pixel one (4:2:0), across columns and rows, and
+    the log mean step inside the blocks of each (how much texture the ratio is set against).
+
+    A JPEG frame at low quality has clear ratios above 0; a camera frame, noise and weather
+    have none. Read at the agent's size, where an encoder left its grid.
+    """
+    if not (frames.ndim == 4 and frames.shape[-1] == 3 and frames.dtype == np.uint8):
+        raise FrameError(f"block grid features need (B, H, W, 3) uint8 frames, got {frames.shape}")
+    x = frames.astype(np.float32)
+    luma = x @ np.float32([0.299, 0.587, 0.114])
+    chroma = np.abs(x[..., 2] - luma) + np.abs(x[..., 0] - luma)
+    out = []
+    inside = []
+    for channel, period in ((luma, 8), (chroma, 16)):
+        for axis in (2, 1):
+            edge, rest = _grid_contrast(channel, period, axis)
+            out.append(np.log((edge + 0.1) / (rest + 0.1)))
+            inside.append(rest)
+    out.append(np.log(0.1 + (inside[0] + inside[1]) / 2))
+    out.append(np.log(0.1 + (inside[2] + inside[3]) / 2))
+    return np.stack(out, axis=1).astype(np.float32)
+
+
 def blend_features(
     frame_stats: np.ndarray,
     regressors: np.ndarray,
-    band_side: int,
+    config: BlendConfig,
     gains: np.ndarray | None = None,
     gates: np.ndarray | None = None,
+    raw: np.ndarray | None = None,
 ) -> np.ndarray:
     """(B, 72) frame statistics, (B, 5, H, W, 3) regressors, (B,) contrast gains (default 1)
-    and veil gates (default 0) -> (B, :data:`NUM_FEATURES`)."""
+    and veil gates (default 0), and with ``config.block_features`` the (B, H, W, 3) uint8
+    agent's frames -> (B, ``config.num_features``)."""
     n = len(frame_stats)
     gains = np.ones(n) if gains is None else np.asarray(gains, dtype=np.float64)
     gates = np.zeros(n) if gates is None else np.asarray(gates, dtype=np.float64)
     flat = regressors.reshape(n, NUM_TERMS, -1)
     energy = np.log1p(np.einsum("bki,bki->bk", flat, flat).astype(np.float64) / flat.shape[2])
-    side = np.full((n, 1), np.log(min(regressors.shape[2:4]) / band_side))
+    side = np.full((n, 1), np.log(min(regressors.shape[2:4]) / config.band_side))
     extra = np.stack([np.log(np.maximum(gains, 1e-6)), gates], axis=1)
-    return np.concatenate([frame_stats, energy, side, extra], axis=1).astype(np.float32)
+    parts = [frame_stats, energy, side, extra]
+    if config.block_features:
+        if raw is None or raw.shape[:3] != regressors.shape[:1] + regressors.shape[2:4]:
+            got = None if raw is None else raw.shape
+            raise FrameError(
+                f"block features need the agent's frames beside the regressors, got {got}"
+            )
+        parts.append(block_grid_features(raw))
+    return np.concatenate(parts, axis=1).astype(np.float32)
 
 
 def combine(restored: np.ndarray, regressors: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -198,10 +276,16 @@ class InputBlend(LearnedHead):
     config_type = BlendConfig
     net_type = BlendNet
 
+    @classmethod
+    def build_net(cls, config: BlendConfig) -> BlendNet:
+        return BlendNet(config.hidden, config.num_features)
+
     @torch.no_grad()
     def weights(self, features: np.ndarray) -> np.ndarray:
-        """(B, :data:`NUM_FEATURES`) -> (B, 5) weights in [0, 1]."""
-        return torch.sigmoid(self.net(torch.from_numpy(features))).double().numpy()
+        """(B, ``config.num_features``) -> (B, 5) weights in [0, 1] (0 for terms the config
+        leaves out)."""
+        w = torch.sigmoid(self.net(torch.from_numpy(features))).double().numpy()
+        return w * self.config.term_mask
 
     def __call__(
         self,
@@ -228,6 +312,8 @@ class InputBlend(LearnedHead):
                 f"input blend needs ({len(source)}, {NUM_FRAME_FEATURES}) frame statistics, got "
                 f"{frame_stats.shape}"
             )
+        raw = source if raw is None else raw
         regs = blend_regressors(source, restored, self.config, raw)
-        w = self.weights(blend_features(frame_stats, regs, self.config.band_side, gains, gates))
+        feats = blend_features(frame_stats, regs, self.config, gains, gates, raw)
+        w = self.weights(feats)
         return combine(restored, regs, w.astype(np.float32)), w

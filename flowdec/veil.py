@@ -15,11 +15,13 @@ a two-layer MLP -> 12 affine parameters (``A = I + dA``, ``b``) and a gate logit
 ramp from ``gate_low`` (no correction) to ``gate_high`` (all of it); fitting sets ``gate_low``
 so that a chosen share of clean training frames (99.5% by default) is left exactly as it is.
 
-Training (:mod:`flowdec.training.fit_veil`, ``flowdec fit-veil``) is family-aware: clean
-training frames corrupted by :class:`~flowdec.augment_family.FamilyCorruptor`, never the
-evaluation code. The target is the clean frame for the veil branches (haze, snow, photometric)
-and the corrupted frame itself for every other branch (noise, compression, blur and the
-held-out branch are the flow's job), plus clean frames as their own target.
+Training (:mod:`flowdec.training.fit_veil`, ``flowdec fit-veil``) runs under the model folder's
+own protocol, never the evaluation code. Family-aware: clean training frames corrupted by
+:class:`~flowdec.augment_family.FamilyCorruptor`, the target the clean frame for the veil
+branches (haze, snow, photometric) and the corrupted frame itself for every other branch (noise,
+compression, blur and the held-out branch are the flow's job), plus clean frames as their own
+target. Held-out: the release's recipe, the target clean for its colour-jitter branch
+(``simsiam``).
 
 A folder holds ``veil.json`` (format, :class:`VeilConfig`, how it was fitted) and
 ``veil.safetensors`` (the MLP and the feature normalisation).

@@ -11,14 +11,15 @@ from flowdec.errors import CheckpointError, ConfigError, FrameError
 from flowdec.filter import CONFIG_FILE, FlowDec, FlowDecConfig
 from flowdec.input_blend import (
     BLEND_SUBDIR,
+    NUM_BLOCK_FEATURES,
     NUM_FEATURES,
     NUM_TERMS,
     WEIGHTS_NAME,
     BlendConfig,
-    BlendNet,
     InputBlend,
     blend_features,
     blend_regressors,
+    block_grid_features,
     combine,
 )
 from flowdec.training.fit_blend import blend_training_set, fit_blend
@@ -37,12 +38,13 @@ def blurred(frames: np.ndarray) -> np.ndarray:
     return np.stack([cv2.GaussianBlur(f, (0, 0), 1.5) for f in frames])
 
 
-def crafted(logits: list[float], hidden: int = 8, band_side: int = 32) -> InputBlend:
+def crafted(logits: list[float], hidden: int = 8, band_side: int = 32, **settings) -> InputBlend:
     """A blend whose weights are sigmoid(logits) whatever the frame."""
-    net = BlendNet(hidden)
+    config = BlendConfig(hidden=hidden, band_side=band_side, **settings)
+    net = InputBlend.build_net(config)
     with torch.no_grad():
         net.mlp[-1].bias.copy_(torch.tensor(logits))
-    return InputBlend(net, BlendConfig(hidden=hidden, band_side=band_side))
+    return InputBlend(net, config)
 
 
 @pytest.mark.parametrize("shape", [(32, 32), (48, 80)])
@@ -71,6 +73,68 @@ def test_the_smooth_term_sees_block_edges_and_nothing_on_a_flat_frame():
     cfg = BlendConfig(band_side=32)
     assert np.abs(blend_regressors(flat, flat, cfg)[:, 3]).max() < 1e-3
     assert np.abs(blend_regressors(blocky, blocky, cfg)[:, 3]).mean() > 0.3
+
+
+def jpeg(frames: np.ndarray, quality: int) -> np.ndarray:
+    def one(f: np.ndarray) -> np.ndarray:
+        ok, buf = cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        assert ok
+        return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+    return np.stack([one(f) for f in frames])
+
+
+def camera_like(n: int, side: int, seed: int = 0) -> np.ndarray:
+    """Colour gradients with soft texture and no edge that could fall on a block grid."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:side, 0:side] / side
+    base = 60 + 120 * (rng.uniform(0, 1, (n, 1, 1, 3)) * xx[..., None] + 0.5 * yy[..., None])
+    texture = np.stack([cv2.GaussianBlur(t, (0, 0), 1.5) for t in rng.normal(0, 30, base.shape)])
+    return np.clip(base + texture, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("side", [64, 72])
+def test_block_grid_features_see_a_jpeg_grid_and_not_noise_or_a_camera_frame(side):
+    clean = camera_like(4, side, seed=1)
+    noisy = np.clip(clean + np.random.default_rng(0).normal(0, 25, clean.shape), 0, 255)
+    feats = {
+        "clean": block_grid_features(clean),
+        "noise": block_grid_features(noisy.astype(np.uint8)),
+        "jpeg": block_grid_features(jpeg(clean, 10)),
+    }
+    assert all(f.shape == (4, NUM_BLOCK_FEATURES) and f.dtype == np.float32 for f in feats.values())
+    assert feats["jpeg"][:, :2].min() > 1.0  # luma steps across the 8-pixel grid
+    assert np.abs(feats["clean"][:, :2]).max() < 0.3 and np.abs(feats["noise"][:, :4]).max() < 0.2
+    assert np.median(feats["jpeg"][:, 2:4]) > 1.0 > np.abs(feats["clean"][:, 2:4]).max()
+    assert feats["noise"][:, 4].min() > feats["clean"][:, 4].max()  # texture inside the blocks
+    tiny = block_grid_features(np.zeros((2, 8, 8, 3), np.uint8))  # no grid line inside
+    assert np.isfinite(tiny).all()
+    with pytest.raises(FrameError, match="block grid"):
+        block_grid_features(clean.astype(np.float32))
+
+
+def test_terms_and_block_features_are_saved_settings_that_old_files_read_as_before(tmp_path):
+    f = textured(2)
+    no_raw = crafted([9.0] * 5, terms=("low", "mid", "high", "smooth"))
+    _, w = no_raw(f, blurred(f), frame_features(f), raw=f // 2)
+    assert np.all(w[:, 4] == 0) and np.all(w[:, :4] > 0.99)
+    blocks = crafted([0.0] * 5, block_features=True)
+    assert blocks.config.num_features == NUM_FEATURES + NUM_BLOCK_FEATURES
+    blocks.save(tmp_path / "b")
+    back = InputBlend.load(tmp_path / "b")
+    assert back.config == blocks.config
+    assert back.net.feature_mean.shape == (blocks.config.num_features,)
+    regs = blend_regressors(f, f, blocks.config)
+    with pytest.raises(FrameError, match="block features need"):
+        blend_features(frame_features(f), regs, blocks.config)
+    saved = json.loads((tmp_path / "b" / "blend.json").read_text())
+    for key in ("block_features", "terms"):  # a blend.json written before the two settings
+        saved["config"].pop(key)
+    old = BlendConfig.from_dict(saved["config"], saved=True)
+    assert old.block_features is False and old.terms == BlendConfig().terms
+    for bad in (("low", "low"), ("glow",), ()):
+        with pytest.raises(ConfigError, match="blend terms"):
+            BlendConfig(terms=bad)
 
 
 def test_bad_frames_and_settings_get_typed_errors():
@@ -118,7 +182,7 @@ def synthetic_set(n: int = 96, pixels: int = 256, seed: int = 0) -> dict[str, np
     flat = regs.reshape(n, NUM_TERMS, -1, 3)
     err = (clean.astype(np.float32) - res).reshape(n, -1, 3)
     return {
-        "features": blend_features(frame_features(src), regs, cfg.band_side),
+        "features": blend_features(frame_features(src), regs, cfg),
         "regressors": np.take_along_axis(flat, idx[:, None, :, None], 2).transpose(0, 2, 1, 3),
         "errors": np.take_along_axis(err, idx[..., None], 1),
         "branches": branch,
@@ -137,6 +201,12 @@ def test_the_fit_gives_detail_back_to_clean_frames_and_keeps_noise_out():
     assert w_clean["high"] > w_noise["high"] + 0.4 and w_noise["high"] < 0.3
     with pytest.raises(ConfigError):
         fit_blend(data, epochs=0)
+    with pytest.raises(ConfigError, match="features per frame"):
+        fit_blend(data, BlendConfig(band_side=32, block_features=True), epochs=1, progress=False)
+    masked = fit_blend(data, BlendConfig(hidden=16, band_side=32, terms=("low", "mid", "high")),
+                       epochs=5, batch_size=32, progress=False)  # fmt: skip
+    assert all(row["median_weights"]["raw"] == 0 and row["median_weights"]["smooth"] == 0
+               for row in masked.record["held_back"].values())  # fmt: skip
 
 
 def test_the_training_set_pairs_each_restoration_with_its_clean_frame():

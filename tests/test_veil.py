@@ -113,6 +113,9 @@ def test_the_fit_learns_to_lift_a_veil_and_to_leave_clean_frames_alone():
         "inputs": pix(frames),
         "targets": pix(np.concatenate([clean, clean])),
         "branches": np.array([3] * 96 + [0] * 96),  # snow, then clean
+        "veiled": np.array([True] * 96 + [False] * 96),
+        "protocol": "family-aware",
+        "veil_branches": ("snow",),
     }
     corrector = fit_veil(data, hidden=16, epochs=150, batch_size=32, lr=3e-3, progress=False)
     rec = corrector.record
@@ -137,10 +140,20 @@ def test_the_training_set_targets_clean_frames_only_for_veil_branches():
     same = np.all(data["inputs"] == data["targets"], axis=(1, 2))
     assert np.all(same[~veiled]) and np.all(b[-24:] == 0)
     assert veiled.any() and not np.all(same[veiled])  # a veil branch's target is the clean frame
+    assert np.array_equal(data["veiled"], veiled) and list(data["branch_names"])[0] == "clean"
     again = veil_training_set(clean, variants=2, seed=0, pixels=64, progress=False)
     assert all(np.array_equal(data[k], again[k]) for k in data)
     with pytest.raises(ConfigError, match="uint8"):
         veil_training_set(clean.astype(np.float32), progress=False)
+    held = veil_training_set(clean, variants=2, seed=0, pixels=64, progress=False,
+                             protocol="held-out", veil_branches=("simsiam", "pixmix"))  # fmt: skip
+    names = list(held["branch_names"])
+    assert names == ["clean", "gaussian_noise", "pixmix", "simsiam"]
+    assert np.array_equal(held["veiled"], np.isin(held["branches"], [2, 3]))
+    same = np.all(held["inputs"] == held["targets"], axis=(1, 2))
+    assert np.all(same[~held["veiled"]]) and not np.all(same[held["veiled"]])
+    with pytest.raises(ConfigError, match="not held-out corruption branches"):
+        veil_training_set(clean, protocol="held-out", veil_branches=("snow",), progress=False)
 
 
 # ---- FlowDec with a veil correction -------------------------------------------------------
@@ -206,11 +219,13 @@ def test_fit_veil_command_writes_into_a_model_folder_and_switches_it_on(
     argv = ["fit-veil", "--data", str(tmp_path), "--model", str(tmp_path / "m"), "--frames",
             "32", "--variants", "1", "--epochs", "2", "--pixels", "16",
             "--threads", "1"]  # fmt: skip
-    assert cli.main(argv) != 0  # no training.json: not known to be family-aware
-    assert "only goes into a family-aware model folder" in capsys.readouterr().err
+    assert cli.main(argv) != 0  # no training.json: its protocol is not known
+    assert "has no training.json" in capsys.readouterr().err
     assert not (tmp_path / "m" / VEIL_SUBDIR).exists() and not seen
     card = {"corruptions": {"protocol": "family-aware"}}
     (tmp_path / "m" / "training.json").write_text(json.dumps(card))
+    assert cli.main([*argv, "--protocol", "held-out"]) != 0
+    assert "its veil is fitted under its own protocol" in capsys.readouterr().err
 
     def fake_frames(directory, max_frames=None, seed=0, progress=True):
         seen.update(directory=directory, max_frames=max_frames)
@@ -223,3 +238,8 @@ def test_fit_veil_command_writes_into_a_model_folder_and_switches_it_on(
     assert meta["flowdec"]["veil_correction"] is True
     assert meta["extra"]["veil"]["frames"] == 32 and meta["extra"]["veil"]["variants"] == 1
     assert FlowDec.from_pretrained(tmp_path / "m").veil is not None
+    assert meta["extra"]["veil"]["protocol"] == "family-aware"
+    (tmp_path / "m" / "training.json").write_text(json.dumps({"corruptions": {}}))  # held-out
+    assert cli.main(argv) == 0
+    record = json.loads((tmp_path / "m" / CONFIG_FILE).read_text())["extra"]["veil"]
+    assert record["protocol"] == "held-out" and record["veil_branches"] == ["simsiam"]

@@ -7,10 +7,13 @@ The blend is fitted on the folder's own restorations under the folder's own trai
 protocols), never the evaluation code. Each clean frame of each ``--data`` collection is
 corrupted ``--variants`` times and also kept once as itself; the model (input blend off, its
 other settings as shipped) restores each as the first frame of an episode of its own, with its
-own start-noise seed; the four regressors are computed from the encoded and the restored frame,
-and ``--pixels`` random pixels per frame of them and of the clean frame are kept. The MLP then
-minimises the squared error of the blended pixels to the clean ones. A collection at another
-frame size (``flowdec collect --frame-size 224``) teaches the size term.
+own start-noise seed; the five regressors are computed from the encoded, the restored and the
+agent's frame, and ``--pixels`` random pixels per frame of them and of the clean frame are kept.
+The MLP then minimises the mean log squared error of the blended pixels to the clean ones. A
+collection at another frame size (``flowdec collect --frame-size 224``) teaches the size term.
+``--no-block-features`` and ``--terms`` set :class:`~flowdec.input_blend.BlendConfig`'s
+``block_features`` and ``terms``; a ``--set-cache`` file holds the features of the config it
+was built with.
 
 Example (what the shipped family-aware folder's ``blend/`` was fitted with; see its model card)::
 
@@ -41,23 +44,8 @@ from flowdec.input_blend import (
     blend_features,
     blend_regressors,
 )
-from flowdec.training.protocols import corrupt_frames, protocol_corruptor
+from flowdec.training.protocols import corrupt_frames, model_protocol, protocol_corruptor
 from flowdec.veil import frame_features
-
-
-def model_protocol(model: Path) -> str:
-    """The training protocol of a FlowDec model folder's flow, from its ``training.json``
-    (cards written before protocols existed trained on the held-out recipe)."""
-    from flowdec.checkpoint import read_json
-
-    card = model / "training.json"
-    if not card.is_file():
-        raise ConfigError(
-            f"{model} has no training.json: the blend is fitted under the protocol the flow was "
-            "trained with, and this folder does not say which"
-        )
-    corruptions = read_json(card).get("corruptions") or {}
-    return corruptions.get("protocol", "held-out")
 
 
 def blend_training_set(
@@ -115,7 +103,7 @@ def blend_training_set(
         if stats is None:  # neither veil nor blend on: the statistics the blend will read
             stats = frame_features(source)
         r = blend_regressors(source, restored, config, raw=seen)
-        feats.append(blend_features(stats, r, config.band_side, gains, gates))
+        feats.append(blend_features(stats, r, config, gains, gates, raw=seen))
         idx = rng.integers(0, h * w, (len(clean), pixels))
         flat = r.reshape(len(clean), NUM_TERMS, h * w, 3)
         regs.append(
@@ -174,7 +162,14 @@ def fit_blend(
     feats = torch.from_numpy(data["features"]).float()
     regs = torch.from_numpy(data["regressors"])
     errs = torch.from_numpy(data["errors"])
-    net = BlendNet(config.hidden)
+    if feats.shape[1] != config.num_features:
+        raise ConfigError(
+            f"the training set has {feats.shape[1]} features per frame, the blend config "
+            f"{config.num_features} (block_features={config.block_features}): build the set "
+            "with the same config"
+        )
+    mask = torch.from_numpy(config.term_mask)
+    net = BlendNet(config.hidden, config.num_features)
     net.fit_normalisation(feats)
     perm = torch.randperm(len(feats), generator=torch.Generator().manual_seed(seed))
     n_val = int(len(feats) * val_share)
@@ -186,7 +181,7 @@ def fit_blend(
         order = train[torch.randperm(len(train))]
         for i in range(0, len(order), batch_size):
             j = order[i : i + batch_size]
-            w = torch.sigmoid(net(feats[j]))
+            w = torch.sigmoid(net(feats[j])) * mask
             # the mean log error is the mean PSNR (up to sign and scale): a clean frame's small
             # error counts as much as a snowed one's large error
             loss = torch.log1p(_blended_error(w, regs[j].float(), errs[j].float())).mean()
@@ -197,7 +192,7 @@ def fit_blend(
     blend = InputBlend(net, config)
     rows = val if n_val else train
     with torch.no_grad():
-        w = torch.sigmoid(net(feats[rows]))
+        w = torch.sigmoid(net(feats[rows])) * mask
         r, e = regs[rows].float(), errs[rows].float()
         fitted = _blended_error(w, r, e).numpy()
         agent = torch.tensor([[1.0, 1.0, 1.0, 0.0, 1.0]]).expand(len(rows), NUM_TERMS)
@@ -255,6 +250,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variants", type=int, default=2, help="corrupted copies per frame")
     p.add_argument("--pixels", type=int, default=1024, help="pixels per frame in the loss")
     p.add_argument("--hidden", type=int, default=64)
+    p.add_argument(
+        "--block-features",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the MLP also reads the agent's frame's JPEG block grid (input_blend."
+        "block_grid_features)",
+    )
+    p.add_argument(
+        "--terms",
+        nargs="+",
+        choices=BLEND_TERMS,
+        default=list(BLEND_TERMS),
+        help="the regressors the blend may use (the others' weights are 0)",
+    )
     p.add_argument("--epochs", type=int, default=150)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
@@ -296,7 +305,9 @@ def run(args: argparse.Namespace) -> int:
         frames_per *= len(args.data)
     if len(frames_per) != len(args.data):
         raise ConfigError(f"--frames gives {len(frames_per)} counts for {len(args.data)} --data")
-    config = BlendConfig(hidden=args.hidden)
+    config = BlendConfig(
+        hidden=args.hidden, block_features=args.block_features, terms=tuple(args.terms)
+    )
     wall0 = time.perf_counter()
     cache = Path(args.set_cache) if args.set_cache else None
     if cache is not None and cache.is_file():

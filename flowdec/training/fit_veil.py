@@ -1,12 +1,18 @@
 """Fit the veil correction (:mod:`flowdec.veil`) on clean training frames: ``flowdec fit-veil``.
 
-Family-aware only: each clean frame is corrupted ``--variants`` times by
-:class:`~flowdec.augment_family.FamilyCorruptor` (the project's own haze, snow, photometric,
-noise, compression and blur models, never the evaluation code), rounded to uint8 and passed
-through the contrast canonicaliser, as FlowDec sees a frame; each clean frame is also kept once
-as itself. Targets: the clean frame for the veil branches (haze, snow, photometric), the
-corrupted frame itself for every other branch, so the correction learns to take veils off and to
-leave everything else to the flow. The loss is the mean squared error of the gated map on
+Under the model folder's own training protocol (its ``training.json``; ``--protocol`` with
+``--out``), never the evaluation code. Each clean frame is corrupted ``--variants`` times, rounded
+to uint8 and passed through the contrast canonicaliser, as FlowDec sees a frame; each clean frame
+is also kept once as itself. Targets: the clean frame for the protocol's veil branches
+(:data:`VEIL_BRANCHES`), the corrupted frame itself for every other branch, so the correction
+learns to take veils off and to leave everything else to the flow.
+
+- *family-aware*: :class:`~flowdec.augment_family.FamilyCorruptor` (the project's own haze,
+  snow, photometric, noise, compression and blur models); veil branches haze, snow, photometric.
+- *held-out*: the release's recipe (:class:`~flowdec.augment.TrainingCorruptor`); veil branch
+  ``simsiam`` (colour jitter, grayscale, blur, noise: the map learns to undo the jitter), or
+  those ``--veil-branches`` names (``pixmix`` as well: mixing pictures laid over the frame).
+ The loss is the mean squared error of the gated map on
 ``--pixels`` random pixels per frame, plus a small cross-entropy that teaches the gate which
 frames carry a veil. Finally ``gate_low`` is set to the ``--keep-quantile`` quantile of the
 gate logit over the frames without a veil (clean ones and those of the flow's branches), so
@@ -29,10 +35,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from flowdec.augment_family import FAMILY_BRANCHES, FamilyCorruptionConfig, FamilyCorruptor
 from flowdec.canonical import make_canonicaliser
 from flowdec.errors import ConfigError
-from flowdec.training.protocols import corrupt_frames
+from flowdec.training.protocols import PROTOCOLS, corrupt_frames, protocol_corruptor
 from flowdec.veil import (
     VEIL_SUBDIR,
     VeilConfig,
@@ -42,9 +47,11 @@ from flowdec.veil import (
     frame_features,
 )
 
-#: the FamilyCorruptor branches whose target is the clean frame
-VEIL_BRANCHES: tuple[str, ...] = ("haze", "snow", "photometric")
-_VEIL_IDS = [FAMILY_BRANCHES.index(b) for b in VEIL_BRANCHES]
+#: per protocol, the training branches whose target is the clean frame
+VEIL_BRANCHES: dict[str, tuple[str, ...]] = {
+    "family-aware": ("haze", "snow", "photometric"),
+    "held-out": ("simsiam",),
+}
 
 
 def veil_training_set(
@@ -55,6 +62,8 @@ def veil_training_set(
     family: dict | None = None,
     chunk: int = 256,
     progress: bool = True,
+    protocol: str = "family-aware",
+    veil_branches: tuple[str, ...] | None = None,
 ) -> dict[str, np.ndarray]:
     """Features, sampled pixels and branches of corrupted copies of clean ``frames``.
 
@@ -63,18 +72,30 @@ def veil_training_set(
         variants: corrupted copies per frame (each frame is also kept once, clean).
         seed: seeds the corruptions and the pixel sampling.
         pixels: pixels sampled per frame for the loss.
-        family: :class:`FamilyCorruptionConfig` fields that differ from its defaults.
+        family: :class:`~flowdec.augment_family.FamilyCorruptionConfig` fields that differ
+            from its defaults (family-aware only).
+        protocol: one of :data:`~flowdec.training.protocols.PROTOCOLS`.
+        veil_branches: the protocol's branches whose target is clean (default
+            :data:`VEIL_BRANCHES`).
 
     Returns:
-        ``features`` (M, 72) float32, ``inputs`` / ``targets`` (M, pixels, 3) uint8 and
-        ``branches`` (M,) int64 (indices of :data:`FAMILY_BRANCHES`; 0 is clean), with
-        ``M = N * (variants + 1)``.
+        ``features`` (M, 72) float32, ``inputs`` / ``targets`` (M, pixels, 3) uint8,
+        ``branches`` (M,) int64 (indices into ``branch_names``; 0 is clean), ``veiled`` (M,)
+        bool (the target is the clean frame) and ``branch_names``, ``M = N * (variants + 1)``.
     """
     if frames.ndim != 4 or frames.dtype != np.uint8 or frames.shape[-1] != 3 or not len(frames):
         raise ConfigError(f"need (N, H, W, 3) uint8 clean frames, got {frames.shape}")
     if variants < 1 or pixels < 1:
         raise ConfigError(f"variants and pixels must be >= 1, got {variants} and {pixels}")
-    corruptor = FamilyCorruptor(FamilyCorruptionConfig(**(family or {})), seed=seed)
+    corruptor, description = protocol_corruptor(protocol, seed=seed, family=family)
+    names = list(description["branches"])
+    veil_branches = tuple(veil_branches or VEIL_BRANCHES[protocol])
+    unknown = [b for b in veil_branches if b not in names or b == "clean"]
+    if unknown:
+        raise ConfigError(
+            f"veil branches {unknown} are not {protocol} corruption branches {names[1:]}"
+        )
+    veil_ids = [names.index(b) for b in veil_branches]
     canon = make_canonicaliser("contrast")
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -91,16 +112,21 @@ def veil_training_set(
         idx = rng.integers(0, h * w, (len(clean), pixels))[..., None]
         seen_px = np.take_along_axis(seen.reshape(len(clean), -1, 3), idx, axis=1)
         clean_px = np.take_along_axis(clean.reshape(len(clean), -1, 3), idx, axis=1)
-        veiled = np.isin(branch, _VEIL_IDS)[:, None, None]
+        veiled = np.isin(branch, veil_ids)[:, None, None]
         feats.append(frame_features(seen))
         inputs.append(seen_px)
         targets.append(np.where(veiled, clean_px, seen_px))
         branches.append(branch)
+    branches = np.concatenate(branches)
     return {
         "features": np.concatenate(feats),
         "inputs": np.concatenate(inputs),
         "targets": np.concatenate(targets),
-        "branches": np.concatenate(branches),
+        "branches": branches,
+        "veiled": np.isin(branches, veil_ids),
+        "branch_names": np.asarray(names),
+        "protocol": protocol,
+        "veil_branches": veil_branches,
     }
 
 
@@ -134,7 +160,7 @@ def fit_veil(
     inputs = torch.from_numpy(data["inputs"]).float() / 255.0
     targets = torch.from_numpy(data["targets"]).float() / 255.0
     branches = data["branches"]
-    veil_rows = np.isin(branches, _VEIL_IDS)
+    veil_rows = data["veiled"]
     veiled = torch.from_numpy(veil_rows).float()
     net = VeilNet(hidden)
     net.fit_normalisation(feats)
@@ -169,7 +195,8 @@ def fit_veil(
     opened = (logits > low).numpy()
     other = ~clean & ~veil_rows
     corrector.record = {
-        "protocol": "family-aware",
+        "protocol": data["protocol"],
+        "veil_branches": list(data["veil_branches"]),
         "rows": int(len(feats)),
         "val_rows": n_val,
         "hidden": hidden,
@@ -220,39 +247,43 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="a FamilyCorruptionConfig field (repeatable), as in train-flow",
     )
-
-
-def _family_model_config(model: Path) -> dict:
-    """The JSON config of a FlowDec model folder whose flow was trained family-aware."""
-    from flowdec.checkpoint import read_json
-    from flowdec.filter import CONFIG_FILE
-
-    meta = read_json(model / CONFIG_FILE)
-    card = model / "training.json"
-    protocol = (
-        (read_json(card).get("corruptions") or {}).get("protocol") if card.is_file() else None
+    p.add_argument(
+        "--protocol",
+        choices=PROTOCOLS,
+        default=None,
+        help="with --out: the training protocol (with --model: the folder's own, required)",
     )
-    if protocol != "family-aware":
-        raise ConfigError(
-            f"{model}'s flow was trained under protocol {protocol!r} (its training.json); the "
-            "veil correction is fitted on family-aware corruptions, so it only goes into a "
-            "family-aware model folder (use --out to write it elsewhere)"
-        )
-    return meta
+    p.add_argument(
+        "--veil-branches",
+        nargs="+",
+        default=None,
+        help="training branches whose target is the clean frame (default: the protocol's)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from flowdec.checkpoint import write_json
+    from flowdec.checkpoint import read_json, write_json
     from flowdec.filter import CONFIG_FILE
     from flowdec.training.frames import collected_frames
-    from flowdec.training.protocols import parse_family_settings
+    from flowdec.training.protocols import model_protocol, parse_family_settings
 
     torch.set_num_threads(args.threads)
     family = parse_family_settings(args.family_set)
-    meta = _family_model_config(Path(args.model)) if args.model else None
+    meta, protocol = None, args.protocol or "family-aware"
+    if args.model:
+        protocol = model_protocol(Path(args.model))
+        if args.protocol not in (None, protocol):
+            raise ConfigError(
+                f"{args.model}'s flow was trained {protocol} (its training.json), not "
+                f"{args.protocol}: its veil is fitted under its own protocol"
+            )
+        meta = read_json(Path(args.model) / CONFIG_FILE)
     wall0 = time.perf_counter()
     frames = collected_frames(args.data, max_frames=args.frames, seed=args.seed)
-    data = veil_training_set(frames, args.variants, args.seed, args.pixels, family)
+    data = veil_training_set(
+        frames, args.variants, args.seed, args.pixels, family, protocol=protocol,
+        veil_branches=tuple(args.veil_branches) if args.veil_branches else None,
+    )  # fmt: skip
     corrector = fit_veil(
         data, args.hidden, args.epochs, lr=args.lr, seed=args.seed,
         keep_quantile=args.keep_quantile,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -83,6 +84,22 @@ def make_corruptor(
 
     corrupt_pair.runs_on_device = True  # torch ops on the frames' device (train_flow.encode_pairs)
     return corrupt_pair, description
+
+
+def model_protocol(model: str | Path) -> str:
+    """The training protocol of a FlowDec model folder's flow, from its ``training.json``
+    (cards written before protocols existed trained on the held-out recipe). The veil and the
+    blend are fitted under it."""
+    from flowdec.checkpoint import read_json
+
+    card = Path(model) / "training.json"
+    if not card.is_file():
+        raise ConfigError(
+            f"{model} has no training.json: its veil and blend are fitted under the protocol "
+            "the flow was trained with, and this folder does not say which"
+        )
+    corruptions = read_json(card).get("corruptions") or {}
+    return corruptions.get("protocol", "held-out")
 
 
 def protocol_corruptor(
