@@ -22,7 +22,7 @@ does not need (it stretched them 0.2 dB below their input on 128 unseen pairs). 
 weights lie in [0, 1] and are predicted per frame by a small MLP (:class:`BlendNet`) from the
 veil's 72 frame statistics of the canonicalised frame (:func:`flowdec.veil.frame_features`),
 the log energy of each regressor, the frame's size, the contrast gain and the veil gate, and,
-with ``block_features``, six statistics of the agent's frame's JPEG block grid
+with ``block_features``, four statistics of the agent's frame's JPEG block grid
 (:func:`block_grid_features`; the veil's statistics are read at 64x64, where the grid is gone).
 All weights 0 is the restoration itself; ``w_low``, ``w_mid``, ``w_high`` 1 is the encoded
 frame; ``w_raw`` 1 as well is the agent's frame. ``terms`` names the regressors a blend may use
@@ -59,7 +59,7 @@ NUM_TERMS = len(BLEND_TERMS)
 #: log contrast gain, veil gate (then :data:`NUM_BLOCK_FEATURES` more with ``block_features``)
 NUM_FEATURES = NUM_FRAME_FEATURES + NUM_TERMS + 3
 #: :func:`block_grid_features` per frame
-NUM_BLOCK_FEATURES = 6
+NUM_BLOCK_FEATURES = 4
 #: folder of the input blend inside a FlowDec model folder
 BLEND_SUBDIR = "blend"
 CONFIG_NAME = "blend.json"
@@ -205,8 +205,7 @@ def _grid_contrast(channel: np.ndarray, period: int, axis: int) -> tuple[np.ndar
 def block_grid_features(frames: np.ndarray) -> np.ndarray:
     """(B, H, W, 3) uint8 agent's frames -> (B, :data:`NUM_BLOCK_FEATURES`) float32: how much
     larger the steps are across a JPEG block grid than inside its blocks (log ratio), for luma
-    on the 8-pixel grid and chroma on the 16-pixel one (4:2:0), across columns and rows, and
-    the log mean step inside the blocks of each (how much texture the ratio is set against).
+    on the 8-pixel grid and chroma on the 16-pixel one (4:2:0), across columns and rows.
 
     A JPEG frame at low quality has clear ratios above 0; a camera frame, noise and weather
     have none. Read at the agent's size, where an encoder left its grid.
@@ -217,14 +216,10 @@ def block_grid_features(frames: np.ndarray) -> np.ndarray:
     luma = x @ np.float32([0.299, 0.587, 0.114])
     chroma = np.abs(x[..., 2] - luma) + np.abs(x[..., 0] - luma)
     out = []
-    inside = []
     for channel, period in ((luma, 8), (chroma, 16)):
         for axis in (2, 1):
             edge, rest = _grid_contrast(channel, period, axis)
             out.append(np.log((edge + 0.1) / (rest + 0.1)))
-            inside.append(rest)
-    out.append(np.log(0.1 + (inside[0] + inside[1]) / 2))
-    out.append(np.log(0.1 + (inside[2] + inside[3]) / 2))
     return np.stack(out, axis=1).astype(np.float32)
 
 

@@ -106,7 +106,6 @@ def test_block_grid_features_see_a_jpeg_grid_and_not_noise_or_a_camera_frame(sid
     assert feats["jpeg"][:, :2].min() > 1.0  # luma steps across the 8-pixel grid
     assert np.abs(feats["clean"][:, :2]).max() < 0.3 and np.abs(feats["noise"][:, :4]).max() < 0.2
     assert np.median(feats["jpeg"][:, 2:4]) > 1.0 > np.abs(feats["clean"][:, 2:4]).max()
-    assert feats["noise"][:, 4].min() > feats["clean"][:, 4].max()  # texture inside the blocks
     tiny = block_grid_features(np.zeros((2, 8, 8, 3), np.uint8))  # no grid line inside
     assert np.isfinite(tiny).all()
     with pytest.raises(FrameError, match="block grid"):

@@ -12,11 +12,12 @@ learns to take veils off and to leave everything else to the flow.
 - *held-out*: the release's recipe (:class:`~flowdec.augment.TrainingCorruptor`); veil branch
   ``simsiam`` (colour jitter, grayscale, blur, noise: the map learns to undo the jitter), or
   those ``--veil-branches`` names (``pixmix`` as well: mixing pictures laid over the frame).
- The loss is the mean squared error of the gated map on
-``--pixels`` random pixels per frame, plus a small cross-entropy that teaches the gate which
-frames carry a veil. Finally ``gate_low`` is set to the ``--keep-quantile`` quantile of the
-gate logit over the frames without a veil (clean ones and those of the flow's branches), so
-that share of them is left exactly as it is.
+
+The loss is the mean squared error of the gated map on ``--pixels`` random pixels per frame,
+plus a small cross-entropy that teaches the gate which frames carry a veil. Finally
+``gate_low`` is set to the ``--keep-quantile`` quantile of the gate logit over the frames
+without a veil (clean ones and those of the flow's branches), so that share of them is left
+exactly as it is.
 
 Example (what the shipped family-aware folder's ``veil/`` was fitted with)::
 
