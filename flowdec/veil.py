@@ -20,8 +20,8 @@ own protocol, never the evaluation code. Family-aware: clean training frames cor
 :class:`~flowdec.augment_family.FamilyCorruptor`, the target the clean frame for the veil
 branches (haze, snow, photometric) and the corrupted frame itself for every other branch (noise,
 compression, blur and the held-out branch are the flow's job), plus clean frames as their own
-target. Held-out: the release's recipe, the target clean for its colour-jitter branch
-(``simsiam``).
+target. Held-out: the release's recipe, the target clean for its PixMix and SimSiam-style
+branches (mixing pictures laid over the frame, colour jitter).
 
 A folder holds ``veil.json`` (format, :class:`VeilConfig`, how it was fitted) and
 ``veil.safetensors`` (the MLP and the feature normalisation).

@@ -242,4 +242,4 @@ def test_fit_veil_command_writes_into_a_model_folder_and_switches_it_on(
     (tmp_path / "m" / "training.json").write_text(json.dumps({"corruptions": {}}))  # held-out
     assert cli.main(argv) == 0
     record = json.loads((tmp_path / "m" / CONFIG_FILE).read_text())["extra"]["veil"]
-    assert record["protocol"] == "held-out" and record["veil_branches"] == ["simsiam"]
+    assert record["protocol"] == "held-out" and record["veil_branches"] == ["pixmix", "simsiam"]

@@ -9,9 +9,11 @@ learns to take veils off and to leave everything else to the flow.
 
 - *family-aware*: :class:`~flowdec.augment_family.FamilyCorruptor` (the project's own haze,
   snow, photometric, noise, compression and blur models); veil branches haze, snow, photometric.
-- *held-out*: the release's recipe (:class:`~flowdec.augment.TrainingCorruptor`); veil branch
-  ``simsiam`` (colour jitter, grayscale, blur, noise: the map learns to undo the jitter), or
-  those ``--veil-branches`` names (``pixmix`` as well: mixing pictures laid over the frame).
+- *held-out*: the release's recipe (:class:`~flowdec.augment.TrainingCorruptor`); veil branches
+  ``pixmix`` (mixing pictures laid over the frame, added or multiplied) and ``simsiam`` (colour
+  jitter, grayscale, blur, noise). With ``simsiam`` alone the map learned little (it gated 42%
+  of those frames and took fog 0.1 dB below its input on 64 val_seen pairs); with ``pixmix`` it
+  learns to take a bright layer off, which is what snow's whitening is.
 
 The loss is the mean squared error of the gated map on ``--pixels`` random pixels per frame,
 plus a small cross-entropy that teaches the gate which frames carry a veil. Finally
@@ -19,10 +21,12 @@ plus a small cross-entropy that teaches the gate which frames carry a veil. Fina
 without a veil (clean ones and those of the flow's branches), so that share of them is left
 exactly as it is.
 
-Example (what the shipped family-aware folder's ``veil/`` was fitted with)::
+Example (what the shipped folders' ``veil/`` were fitted with; each under its own protocol)::
 
     flowdec fit-veil --data data/pairs-train --frames 10000 --variants 2 \
         --model flowdec/pretrained/flowdec-miniworld-128-family
+    flowdec fit-veil --data data/pairs-train --frames 10000 --variants 2 \
+        --model flowdec/pretrained/flowdec-miniworld-128
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ from flowdec.veil import (
 #: per protocol, the training branches whose target is the clean frame
 VEIL_BRANCHES: dict[str, tuple[str, ...]] = {
     "family-aware": ("haze", "snow", "photometric"),
-    "held-out": ("simsiam",),
+    "held-out": ("pixmix", "simsiam"),
 }
 
 
