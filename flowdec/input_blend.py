@@ -195,10 +195,9 @@ def _grid_contrast(channel: np.ndarray, period: int, axis: int) -> tuple[np.ndar
     if not on_grid.any() or on_grid.all():  # a frame too small to hold a grid line
         zero = np.zeros(len(channel), dtype=np.float32)
         return zero, step.mean(axis=(1, 2))
-    take = np.compress
     return (
-        take(on_grid, step, axis=axis).mean(axis=(1, 2)),
-        take(~on_grid, step, axis=axis).mean(axis=(1, 2)),
+        np.compress(on_grid, step, axis=axis).mean(axis=(1, 2)),
+        np.compress(~on_grid, step, axis=axis).mean(axis=(1, 2)),
     )
 
 

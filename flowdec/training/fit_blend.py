@@ -15,10 +15,14 @@ collection at another frame size (``flowdec collect --frame-size 224``) teaches 
 ``block_features`` and ``terms``; a ``--set-cache`` file holds the features of the config it
 was built with.
 
-Example (what the shipped family-aware folder's ``blend/`` was fitted with; see its model card)::
+Examples (what the shipped folders' ``blend/`` were fitted with; see their model cards; the
+held-out one without ``raw``, which under that recipe learned to undo the contrast stretch)::
 
     flowdec fit-blend --model flowdec/pretrained/flowdec-miniworld-128-family \\
         --data data/pairs-train data/pairs-train-224 --frames 3000 1000 --variants 2
+    flowdec fit-blend --model flowdec/pretrained/flowdec-miniworld-128 \\
+        --data data/pairs-train data/pairs-train-224 --frames 3000 1000 --variants 2 \\
+        --terms low mid high smooth
 """
 
 from __future__ import annotations
