@@ -192,7 +192,7 @@ def _grid_contrast(channel: np.ndarray, period: int, axis: int) -> tuple[np.ndar
     |step| elsewhere) along ``axis`` (1: rows, 2: columns)."""
     step = np.abs(np.diff(channel, axis=axis))
     on_grid = (np.arange(step.shape[axis]) + 1) % period == 0
-    if not on_grid.any() or on_grid.all():  # a frame too small to hold a grid line
+    if not on_grid.any():  # a frame too small to hold a grid line
         zero = np.zeros(len(channel), dtype=np.float32)
         return zero, step.mean(axis=(1, 2))
     return (

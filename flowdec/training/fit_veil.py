@@ -86,7 +86,8 @@ def veil_training_set(
     Returns:
         ``features`` (M, 72) float32, ``inputs`` / ``targets`` (M, pixels, 3) uint8,
         ``branches`` (M,) int64 (indices into ``branch_names``; 0 is clean), ``veiled`` (M,)
-        bool (the target is the clean frame) and ``branch_names``, ``M = N * (variants + 1)``.
+        bool (the target is the clean frame), ``branch_names``, and the ``protocol`` and
+        ``veil_branches`` used (for the record), ``M = N * (variants + 1)``.
     """
     if frames.ndim != 4 or frames.dtype != np.uint8 or frames.shape[-1] != 3 or not len(frames):
         raise ConfigError(f"need (N, H, W, 3) uint8 clean frames, got {frames.shape}")
@@ -256,7 +257,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--protocol",
         choices=PROTOCOLS,
         default=None,
-        help="with --out: the training protocol (with --model: the folder's own, required)",
+        help="with --out: the training protocol (default family-aware); with --model the "
+        "folder's own protocol is used, and a different one here is an error",
     )
     p.add_argument(
         "--veil-branches",
