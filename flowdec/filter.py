@@ -282,8 +282,8 @@ class FrameStats:
         skip: the kind of skip, a key of :data:`SKIP_REASONS` ("" when nothing was skipped).
         contrast_gain: the canonicalisation stretch applied before encoding (1.0 = none).
         veil_gate: the share of the veil correction applied before encoding (0.0 = none).
-        blend_weights: the input blend's weights, in the order of
-            :data:`flowdec.input_blend.BLEND_TERMS`; None when it is off.
+        blend_weights: the input blend's weights, in the order of its config's
+            ``regressors`` (:mod:`flowdec.input_blend`); None when it is off.
     """
 
     stream: Hashable
@@ -832,7 +832,7 @@ class FlowDec(MultiStreamDecorruptor):
         stream_ids: Sequence[Hashable] | None,
     ) -> BatchResult:
         raw = self._check_frames(frames)
-        originals, gains, gates, frame_stats = self.prepare(raw)
+        originals, gains, gates, frame_stats, canonical = self.prepare(raw)
         b = originals.shape[0]
         if stream_ids is None:
             stream_ids = list(range(b))
@@ -851,7 +851,7 @@ class FlowDec(MultiStreamDecorruptor):
                 out = path.from_working(out, originals)
             weights = None
             if self.blend is not None:
-                out, weights = self.blend(originals, out, frame_stats, raw, gains, gates)
+                out, weights = self.blend(originals, out, frame_stats, raw, gains, gates, canonical)
         except BaseException:  # the frames never reached anyone: forget them again
             for s, state in before.items():
                 if state is None:
@@ -883,20 +883,21 @@ class FlowDec(MultiStreamDecorruptor):
 
     def prepare(
         self, frames: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
         """:meth:`canonicalise`, plus the frame statistics (B, 72) of the canonicalised frames
-        that the veil correction and the input blend read (None when neither is on)."""
+        that the veil correction and the input blend read (None when neither is on), and the
+        canonicalised frames themselves (B, H, W, 3) uint8, before the veil correction."""
         gains, gates = np.ones(len(frames)), np.zeros(len(frames))
         if self.canonicaliser is not None:
             frames, gains = self.canonicaliser(frames)
-        stats = None
+        canonical, stats = frames, None
         if self.veil is not None or self.blend is not None:
             from flowdec.veil import frame_features
 
             stats = frame_features(frames)
         if self.veil is not None:
             frames, gates = self.veil(frames, stats)
-        return frames, gains, gates, stats
+        return frames, gains, gates, stats, canonical
 
     def _decorrupt_batch(
         self,

@@ -10,24 +10,31 @@ Under noise the input's coarse band is worth keeping (+0.4 dB), under snow nothi
 So, after decoding and the return to the agent's size, the output becomes
 
     out = restored + w_low * low(d) + w_mid * mid(d) + w_high * high(d) + w_smooth * high(s)
-          + w_raw * (raw - source)
+          + w_raw * (raw - source) + w_veil * (canonical - source) + w_deblock * (j - source)
 
 with ``d = source - restored`` (``source``: the frame as it was encoded, after canonicalisation
-and the veil correction; ``raw``: the frame as the agent gave it), ``s = bilateral(source) -
-source`` (an edge-keeping smoothing that takes JPEG's block edges and ringing down) and three
-Gaussian bands split at ``band_sigma`` and ``band_sigma`` + ``coarse_sigma`` (working-size
-pixels; the split is computed at the working size, the finest band keeps everything above it at
-the agent's size). The last term takes back a share of the canonicalisation, which a JPEG frame
-does not need (it stretched them 0.2 dB below their input on 128 unseen pairs). The five
-weights lie in [0, 1] and are predicted per frame by a small MLP (:class:`BlendNet`) from the
-veil's 72 frame statistics of the canonicalised frame (:func:`flowdec.veil.frame_features`),
-the log energy of each regressor, the frame's size, the contrast gain and the veil gate, and,
-with ``block_features``, four statistics of the agent's frame's JPEG block grid
+and the veil correction; ``canonical``: the frame after canonicalisation only; ``raw``: the frame
+as the agent gave it), ``s = bilateral(source) - source`` (an edge-keeping smoothing that takes
+JPEG's block edges and ringing down), ``j`` the source re-compressed as JPEG at
+``deblock_quality`` on a grid shifted by every ``deblock_stride`` pixels and averaged back
+(re-application of JPEG, Nosratinia 2001: each shift's quantisation error lands elsewhere, the
+average keeps what they share; computed only for frames whose block grid is plain,
+:func:`block_grid_features` above ``deblock_gate``, and zero for the others), and three Gaussian
+bands split at ``band_sigma`` and ``band_sigma`` + ``coarse_sigma`` (working-size pixels; the
+split is computed at the working size, the finest band keeps everything above it at the agent's
+size). The ``raw`` term takes back a share of the canonicalisation and the veil correction,
+which a JPEG frame does not need (it stretched them 0.2 dB below their input on 128 unseen
+pairs); the ``veil`` term the veil correction alone, keeping the contrast stretch. ``regressors``
+names the terms computed (blends fitted before ``veil`` and ``deblock`` existed computed the
+first five) and ``terms`` those that may have a weight (the others' are 0). The weights lie in
+[0, 1] and are predicted per frame by a small MLP (:class:`BlendNet`) from the veil's 72 frame
+statistics of the canonicalised frame (:func:`flowdec.veil.frame_features`), the log energy of
+each regressor, the frame's size, the contrast gain and the veil gate, and, with
+``block_features``, four statistics of the agent's frame's JPEG block grid
 (:func:`block_grid_features`; the veil's statistics are read at 64x64, where the grid is gone).
 All weights 0 is the restoration itself; ``w_low``, ``w_mid``, ``w_high`` 1 is the encoded
-frame; ``w_raw`` 1 as well is the agent's frame. ``terms`` names the regressors a blend may use
-(the others' weights are 0): a held-out blend without ``raw`` cannot learn to undo the contrast
-stretch, which held-out training never shows it a reason to keep.
+frame; ``w_raw`` 1 as well is the agent's frame. A held-out blend without ``raw`` cannot learn
+to undo the contrast stretch, which held-out training never shows it a reason to keep.
 
 Fitting (:mod:`flowdec.training.fit_blend`, ``flowdec fit-blend``) uses the model folder's own
 training protocol (held-out or family-aware corruptions, never the evaluation code) and that
@@ -52,12 +59,15 @@ from flowdec.errors import ConfigError, FrameError
 from flowdec.veil import NUM_FEATURES as NUM_FRAME_FEATURES
 from flowdec.veil import FeatureMLP
 
-#: the regressors, in the order of the weights
-BLEND_TERMS: tuple[str, ...] = ("low", "mid", "high", "smooth", "raw")
-NUM_TERMS = len(BLEND_TERMS)
-#: MLP inputs: frame statistics, regressor log energies, log(frame side / working side),
-#: log contrast gain, veil gate (then :data:`NUM_BLOCK_FEATURES` more with ``block_features``)
-NUM_FEATURES = NUM_FRAME_FEATURES + NUM_TERMS + 3
+#: every regressor a blend can compute, in the order of its weights
+BLEND_TERMS: tuple[str, ...] = ("low", "mid", "high", "smooth", "raw", "veil", "deblock")
+#: the regressors of blends fitted before ``veil`` and ``deblock`` existed
+FIRST_TERMS: tuple[str, ...] = BLEND_TERMS[:5]
+#: MLP inputs besides one log energy per regressor: frame statistics, log(frame side / working
+#: side), log contrast gain, veil gate (then :data:`NUM_BLOCK_FEATURES` more with
+#: ``block_features``)
+NUM_FIXED_FEATURES = NUM_FRAME_FEATURES + 3
+_LATER_CHOICES = ((), ("veil",), ("deblock",), ("veil", "deblock"))
 #: :func:`block_grid_features` per frame
 NUM_BLOCK_FEATURES = 4
 #: folder of the input blend inside a FlowDec model folder
@@ -80,8 +90,14 @@ class BlendConfig(ConfigBase):
             the ``smooth`` term (:func:`cv2.bilateralFilter` at the agent's size, 0-255 levels).
         block_features: the MLP also reads :func:`block_grid_features` of the agent's frame
             (blends fitted before it existed did not).
-        terms: the regressors the blend may use, a subset of :data:`BLEND_TERMS`; the others'
+        regressors: the regressors computed and read (their log energies are features):
+            :data:`FIRST_TERMS`, then any of the later ones, in the order of :data:`BLEND_TERMS`.
+        terms: the regressors the blend may use, a subset of ``regressors``; the others'
             weights are 0.
+        deblock_quality / deblock_stride: the ``deblock`` term's JPEG quality and the step
+            between its grid shifts (``(8 / stride)^2`` encodings per frame).
+        deblock_gate: the ``deblock`` term is computed where the mean of a frame's two luma
+            :func:`block_grid_features` exceeds this (0 elsewhere).
     """
 
     hidden: int = 64
@@ -92,15 +108,33 @@ class BlendConfig(ConfigBase):
     bilateral_sigma_color: float = 25.0
     bilateral_sigma_space: float = 3.0
     block_features: bool = added_later(False)
-    terms: tuple[str, ...] = added_later(BLEND_TERMS)
+    regressors: tuple[str, ...] = added_later(FIRST_TERMS)
+    terms: tuple[str, ...] = added_later(FIRST_TERMS)
+    deblock_quality: int = added_later(20)
+    deblock_stride: int = added_later(2)
+    deblock_gate: float = added_later(0.25)
 
     def __post_init__(self) -> None:
         self.check_types()
-        unknown = [t for t in self.terms if t not in BLEND_TERMS]
-        if unknown or not self.terms or len(set(self.terms)) != len(self.terms):
+        later = self.regressors[len(FIRST_TERMS) :]
+        if self.regressors[: len(FIRST_TERMS)] != FIRST_TERMS or later not in _LATER_CHOICES:
             raise ConfigError(
-                f"blend terms must be distinct names from {BLEND_TERMS}, got {self.terms}"
+                f"blend regressors must be {FIRST_TERMS} and then any of "
+                f"{BLEND_TERMS[len(FIRST_TERMS) :]} in that order, got {self.regressors}"
             )
+        outside = [t for t in self.terms if t not in self.regressors]
+        if outside or not self.terms or len(set(self.terms)) != len(self.terms):
+            raise ConfigError(
+                f"blend terms must be distinct names from the regressors {self.regressors}, got "
+                f"{self.terms}"
+            )
+        if not 1 <= self.deblock_quality <= 100 or self.deblock_stride not in (1, 2, 4, 8):
+            raise ConfigError(
+                "blend deblock_quality must lie in [1, 100] and deblock_stride be 1, 2, 4 or 8, "
+                f"got {self.deblock_quality} and {self.deblock_stride}"
+            )
+        if not np.isfinite(self.deblock_gate):
+            raise ConfigError(f"blend deblock_gate must be finite, got {self.deblock_gate}")
         if not 1 <= self.hidden <= 4096:
             raise ConfigError(f"blend hidden width must lie in [1, 4096], got {self.hidden}")
         if self.band_side < 8:
@@ -116,36 +150,49 @@ class BlendConfig(ConfigBase):
             )
 
     @property
+    def num_regressors(self) -> int:
+        """K, the number of regressors and weights."""
+        return len(self.regressors)
+
+    @property
     def num_features(self) -> int:
         """The MLP's input width."""
-        return NUM_FEATURES + (NUM_BLOCK_FEATURES if self.block_features else 0)
+        block = NUM_BLOCK_FEATURES if self.block_features else 0
+        return NUM_FIXED_FEATURES + self.num_regressors + block
 
     @property
     def term_mask(self) -> np.ndarray:
-        """(5,) float32: 1 for each term in :attr:`terms`, in the order of :data:`BLEND_TERMS`."""
-        return np.float32([t in self.terms for t in BLEND_TERMS])
+        """(K,) float32: 1 for each regressor in :attr:`terms`."""
+        return np.float32([t in self.terms for t in self.regressors])
+
+    def weights_for(self, **named: float) -> np.ndarray:
+        """(K,) float32 weights: ``named`` ones for the regressors named, 0 for the others."""
+        unknown = set(named) - set(self.regressors)
+        if unknown:
+            raise ConfigError(f"{sorted(unknown)} are not among the regressors {self.regressors}")
+        return np.float32([named.get(t, 0.0) for t in self.regressors])
 
 
 class BlendNet(FeatureMLP):
-    """Normalised features (B, ``num_features``) -> (B, 5) weight logits; starts near the
+    """Normalised features (B, ``num_features``) -> (B, K) weight logits; starts near the
     restoration itself (weights sigmoid(-3) = 0.05)."""
 
-    def __init__(self, hidden: int = 64, num_features: int = NUM_FEATURES) -> None:
-        super().__init__(num_features, hidden, NUM_TERMS, bias=-3.0)
+    def __init__(self, hidden: int, num_features: int, num_regressors: int) -> None:
+        super().__init__(num_features, hidden, num_regressors, bias=-3.0)
 
 
-def _check_frames(source: np.ndarray, restored: np.ndarray, raw: np.ndarray) -> None:
-    for name, x in (("source", source), ("restored", restored), ("raw", raw)):
+def _check_frames(**frames: np.ndarray) -> None:
+    shapes = {}
+    for name, x in frames.items():
         if not (
             isinstance(x, np.ndarray) and x.dtype == np.uint8 and x.ndim == 4 and x.shape[-1] == 3
         ):
             got = getattr(x, "shape", None), getattr(x, "dtype", type(x).__name__)
             raise FrameError(f"input blend needs (B, H, W, 3) uint8 {name} frames, got {got}")
-    if not source.shape == restored.shape == raw.shape:
-        raise FrameError(
-            f"input blend: source {source.shape}, restored {restored.shape} and raw {raw.shape} "
-            "frames differ"
-        )
+        shapes[name] = x.shape
+    if len(set(shapes.values())) > 1:
+        listed = ", ".join(f"{name} {shape}" for name, shape in shapes.items())
+        raise FrameError(f"input blend: the frames differ in shape: {listed}")
 
 
 def _split(x: np.ndarray, side: int, sigmas: tuple[float, ...]) -> list[np.ndarray]:
@@ -166,24 +213,57 @@ def _split(x: np.ndarray, side: int, sigmas: tuple[float, ...]) -> list[np.ndarr
     return [x - ups[0], *(ups[k] - ups[k + 1] for k in range(len(ups) - 1)), ups[-1]]
 
 
+def reapplied_jpeg(frame: np.ndarray, quality: int, stride: int) -> np.ndarray:
+    """(H, W, 3) uint8 -> (H, W, 3) float32: the mean of ``frame`` JPEG-compressed at
+    ``quality`` on its 8-pixel grid shifted by every ``stride`` pixels in each direction
+    (OpenCV's encoder, reflected borders)."""
+    h, w = frame.shape[:2]
+    padded = cv2.copyMakeBorder(frame, 8, 8, 8, 8, cv2.BORDER_REFLECT_101)
+    total = np.zeros((h, w, 3), dtype=np.float32)
+    shifts = [(dy, dx) for dy in range(0, 8, stride) for dx in range(0, 8, stride)]
+    for dy, dx in shifts:
+        window = np.ascontiguousarray(padded[8 - dy : 16 + h - dy, 8 - dx : 16 + w - dx])
+        ok, buf = cv2.imencode(".jpg", window, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise FrameError("OpenCV could not JPEG-encode a frame for the deblock term")
+        total += cv2.imdecode(buf, cv2.IMREAD_COLOR)[dy : dy + h, dx : dx + w]
+    return total / len(shifts)
+
+
 def blend_regressors(
-    source: np.ndarray, restored: np.ndarray, config: BlendConfig, raw: np.ndarray | None = None
+    source: np.ndarray,
+    restored: np.ndarray,
+    config: BlendConfig,
+    raw: np.ndarray | None = None,
+    canonical: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(B, H, W, 3) uint8 encoded (``source``), ``restored`` and agent's (``raw``, default
-    ``source``) frames -> (B, 5, H, W, 3) float32 regressors (0-255 units), in the order of
-    :data:`BLEND_TERMS`."""
+    """(B, H, W, 3) uint8 encoded (``source``), ``restored``, agent's (``raw``, default
+    ``source``) and canonicalised (``canonical``: before the veil correction, default
+    ``source``) frames -> (B, K, H, W, 3) float32 regressors (0-255 units), in the order of
+    ``config.regressors``."""
     raw = source if raw is None else raw
-    _check_frames(source, restored, raw)
+    canonical = source if canonical is None else canonical
+    _check_frames(source=source, restored=restored, raw=raw, canonical=canonical)
     c = config
-    out = np.empty((len(source), NUM_TERMS, *source.shape[1:]), dtype=np.float32)
+    names = c.regressors
+    deblock = np.zeros(len(source), dtype=bool)
+    if "deblock" in names:
+        luma = block_grid_features(raw)[:, :2].mean(axis=1)
+        deblock = luma > c.deblock_gate
+    out = np.zeros((len(source), len(names), *source.shape[1:]), dtype=np.float32)
     for i, (x, y) in enumerate(zip(source, restored, strict=True)):
         xf = x.astype(np.float32)
-        out[i, :3] = _split(xf - y.astype(np.float32), c.band_side, (c.band_sigma, c.coarse_sigma))
+        out[i, :3] = _split(xf - y, c.band_side, (c.band_sigma, c.coarse_sigma))
         smooth = cv2.bilateralFilter(
             x, c.bilateral_diameter, c.bilateral_sigma_color, c.bilateral_sigma_space
         ).astype(np.float32)
         out[i, 3] = _split(smooth - xf, c.band_side, (c.band_sigma,))[0]
         out[i, 4] = raw[i].astype(np.float32) - xf
+        if "veil" in names:
+            out[i, names.index("veil")] = canonical[i].astype(np.float32) - xf
+        if deblock[i]:
+            reapplied = reapplied_jpeg(x, c.deblock_quality, c.deblock_stride)
+            out[i, names.index("deblock")] = reapplied - xf
     return out
 
 
@@ -230,13 +310,18 @@ def blend_features(
     gates: np.ndarray | None = None,
     raw: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(B, 72) frame statistics, (B, 5, H, W, 3) regressors, (B,) contrast gains (default 1)
+    """(B, 72) frame statistics, (B, K, H, W, 3) regressors, (B,) contrast gains (default 1)
     and veil gates (default 0), and with ``config.block_features`` the (B, H, W, 3) uint8
     agent's frames -> (B, ``config.num_features``)."""
     n = len(frame_stats)
+    if regressors.shape[:2] != (n, config.num_regressors):
+        raise FrameError(
+            f"blend features need ({n}, {config.num_regressors}, H, W, 3) regressors, got "
+            f"{regressors.shape}"
+        )
     gains = np.ones(n) if gains is None else np.asarray(gains, dtype=np.float64)
     gates = np.zeros(n) if gates is None else np.asarray(gates, dtype=np.float64)
-    flat = regressors.reshape(n, NUM_TERMS, -1)
+    flat = regressors.reshape(n, config.num_regressors, -1)
     energy = np.log1p(np.einsum("bki,bki->bk", flat, flat).astype(np.float64) / flat.shape[2])
     side = np.full((n, 1), np.log(min(regressors.shape[2:4]) / config.band_side))
     extra = np.stack([np.log(np.maximum(gains, 1e-6)), gates], axis=1)
@@ -252,7 +337,7 @@ def blend_features(
 
 
 def combine(restored: np.ndarray, regressors: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """(B, H, W, 3) uint8 + sum_k weights (B, 5) * regressors (B, 5, H, W, 3) -> uint8."""
+    """(B, H, W, 3) uint8 + sum_k weights (B, K) * regressors (B, K, H, W, 3) -> uint8."""
     out = restored.astype(np.float32) + np.einsum("bk,bkhwc->bhwc", weights, regressors)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
@@ -272,11 +357,11 @@ class InputBlend(LearnedHead):
 
     @classmethod
     def build_net(cls, config: BlendConfig) -> BlendNet:
-        return BlendNet(config.hidden, config.num_features)
+        return BlendNet(config.hidden, config.num_features, config.num_regressors)
 
     @torch.no_grad()
     def weights(self, features: np.ndarray) -> np.ndarray:
-        """(B, ``config.num_features``) -> (B, 5) weights in [0, 1] (0 for terms the config
+        """(B, ``config.num_features``) -> (B, K) weights in [0, 1] (0 for terms the config
         leaves out)."""
         w = torch.sigmoid(self.net(torch.from_numpy(features))).double().numpy()
         return w * self.config.term_mask
@@ -289,9 +374,10 @@ class InputBlend(LearnedHead):
         raw: np.ndarray | None = None,
         gains: np.ndarray | None = None,
         gates: np.ndarray | None = None,
+        canonical: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Blend (B, H, W, 3) uint8 encoded (``source``) and agent's (``raw``) frames into their
-        ``restored`` versions.
+        """Blend (B, H, W, 3) uint8 encoded (``source``), agent's (``raw``) and canonicalised
+        (``canonical``) frames into their ``restored`` versions.
 
         Args:
             frame_stats: (B, 72) :func:`flowdec.veil.frame_features` of the canonicalised
@@ -299,7 +385,7 @@ class InputBlend(LearnedHead):
             gains, gates: (B,) contrast gains and veil gates of :meth:`FlowDec.prepare`.
 
         Returns:
-            (frames (B, H, W, 3) uint8, weights (B, 5) in the order of :data:`BLEND_TERMS`).
+            (frames (B, H, W, 3) uint8, weights (B, K) in the order of ``config.regressors``).
         """
         if frame_stats.shape != (len(source), NUM_FRAME_FEATURES):
             raise FrameError(
@@ -307,7 +393,7 @@ class InputBlend(LearnedHead):
                 f"{frame_stats.shape}"
             )
         raw = source if raw is None else raw
-        regs = blend_regressors(source, restored, self.config, raw)
+        regs = blend_regressors(source, restored, self.config, raw, canonical)
         feats = blend_features(frame_stats, regs, self.config, gains, gates, raw)
         w = self.weights(feats)
         return combine(restored, regs, w.astype(np.float32)), w

@@ -11,9 +11,9 @@ from flowdec.errors import CheckpointError, ConfigError, FrameError
 from flowdec.filter import CONFIG_FILE, FlowDec, FlowDecConfig
 from flowdec.input_blend import (
     BLEND_SUBDIR,
+    BLEND_TERMS,
+    FIRST_TERMS,
     NUM_BLOCK_FEATURES,
-    NUM_FEATURES,
-    NUM_TERMS,
     WEIGHTS_NAME,
     BlendConfig,
     InputBlend,
@@ -21,10 +21,16 @@ from flowdec.input_blend import (
     blend_regressors,
     block_grid_features,
     combine,
+    reapplied_jpeg,
 )
 from flowdec.training.fit_blend import blend_training_set, fit_blend
 from flowdec.veil import frame_features
+from tests.test_veil import crafted as crafted_veil
 from tests.test_veil import smooth_frames, tiny_parts
+
+#: the default config's regressors (the first five) and MLP inputs
+NUM_TERMS = len(FIRST_TERMS)
+NUM_FEATURES = BlendConfig().num_features
 
 
 def textured(n: int, side: int = 32, seed: int = 0) -> np.ndarray:
@@ -127,13 +133,20 @@ def test_terms_and_block_features_are_saved_settings_that_old_files_read_as_befo
     with pytest.raises(FrameError, match="block features need"):
         blend_features(frame_features(f), regs, blocks.config)
     saved = json.loads((tmp_path / "b" / "blend.json").read_text())
-    for key in ("block_features", "terms"):  # a blend.json written before the two settings
+    later = ("block_features", "terms", "regressors", "deblock_quality", "deblock_stride",
+             "deblock_gate")  # fmt: skip
+    for key in later:  # a blend.json written before these settings
         saved["config"].pop(key)
     old = BlendConfig.from_dict(saved["config"], saved=True)
-    assert old.block_features is False and old.terms == BlendConfig().terms
-    for bad in (("low", "low"), ("glow",), ()):
+    assert old.block_features is False and old.terms == old.regressors == FIRST_TERMS
+    for bad in (("low", "low"), ("glow",), (), ("low", "veil")):
         with pytest.raises(ConfigError, match="blend terms"):
             BlendConfig(terms=bad)
+    for bad in (FIRST_TERMS[:4], (*FIRST_TERMS, "deblock", "veil"), (*FIRST_TERMS, "glow")):
+        with pytest.raises(ConfigError, match="blend regressors"):
+            BlendConfig(regressors=bad)
+    with pytest.raises(ConfigError, match="deblock_quality"):
+        BlendConfig(deblock_stride=3)
 
 
 def test_bad_frames_and_settings_get_typed_errors():
@@ -200,7 +213,7 @@ def test_the_fit_gives_detail_back_to_clean_frames_and_keeps_noise_out():
     assert w_clean["high"] > w_noise["high"] + 0.4 and w_noise["high"] < 0.3
     with pytest.raises(ConfigError):
         fit_blend(data, epochs=0)
-    with pytest.raises(ConfigError, match="features per frame"):
+    with pytest.raises(ConfigError, match="features and 5 regressors per frame"):
         fit_blend(data, BlendConfig(band_side=32, block_features=True), epochs=1, progress=False)
     masked = fit_blend(data, BlendConfig(hidden=16, band_side=32, terms=("low", "mid", "high")),
                        epochs=5, batch_size=32, progress=False)  # fmt: skip
@@ -307,4 +320,56 @@ def test_fit_blend_command_uses_the_folder_protocol_and_switches_the_blend_on(
     record = meta["extra"]["input_blend"]
     assert meta["flowdec"]["input_blend"] is True and record["protocol"] == "held-out"
     assert record["rows"] == (8 + 4) * 2 and record["frames"] == [8, 4]
-    assert FlowDec.from_pretrained(tmp_path / "m").blend is not None
+    loaded = FlowDec.from_pretrained(tmp_path / "m").blend
+    assert loaded.config.regressors == loaded.config.terms == BLEND_TERMS  # all by default
+    assert cli.main([*argv, "--terms", "low", "mid", "high", "veil"]) == 0
+    loaded = FlowDec.from_pretrained(tmp_path / "m").blend
+    assert loaded.config.regressors == (*FIRST_TERMS, "veil")
+    assert loaded.config.terms == ("low", "mid", "high", "veil")
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return float(10 * np.log10(255.0**2 / mse))
+
+
+def test_the_deblock_term_lifts_a_jpeg_frame_and_is_zero_where_no_grid_shows():
+    clean = camera_like(4, 64, seed=2)
+    blocky = jpeg(clean, 10)
+    cfg = BlendConfig(band_side=32, regressors=BLEND_TERMS, terms=BLEND_TERMS, deblock_quality=10)
+    regs = blend_regressors(blocky, blocky, cfg)
+    assert regs.shape == (4, len(BLEND_TERMS), 64, 64, 3)
+    deblocked = np.clip(np.rint(blocky + regs[:, BLEND_TERMS.index("deblock")]), 0, 255)
+    assert psnr(deblocked, clean) > psnr(blocky, clean) + 0.3
+    assert np.abs(blend_regressors(clean, clean, cfg)[:, BLEND_TERMS.index("deblock")]).max() == 0
+    flat = np.full((40, 48, 3), 90, np.uint8)
+    again = reapplied_jpeg(flat, quality=50, stride=4)
+    assert again.shape == (40, 48, 3) and again.dtype == np.float32
+    assert np.abs(again - flat).max() <= 1.0  # JPEG keeps a flat frame
+
+
+def test_the_veil_term_takes_back_the_veil_correction_and_keeps_the_stretch():
+    codec, net, cents = tiny_parts()
+    cfg = FlowDecConfig(steps=2, w_theta=1.0, input_blend=True, veil_correction=True,
+                        canonicalise="contrast")  # fmt: skip
+    squeezed = (textured(1)[0] * 0.25 + 100).astype(np.uint8)
+    veil = crafted_veil(offset=-0.3, logit=5.0)
+    regressors = (*FIRST_TERMS, "veil")
+
+    def blended(raw: float, veil_back: float) -> FlowDec:
+        blend = crafted([9.0, 9.0, 9.0, -9.0, raw, veil_back], regressors=regressors,
+                        terms=regressors)  # fmt: skip
+        return FlowDec(codec, net, cents, cfg, veil=veil, blend=blend)
+
+    fd = blended(-9.0, -9.0)
+    source, _, gates, _, canonical = fd.prepare(squeezed[None])
+    assert gates[0] == 1.0 and np.abs(canonical.astype(int) - squeezed).mean() > 4
+    assert np.abs(source.astype(int) - canonical).mean() > 20  # the veil map moved it
+    for (raw, veil_back), want in (
+        ((-9.0, -9.0), source[0]),
+        ((-9.0, 9.0), canonical[0]),
+        ((9.0, -9.0), squeezed),
+    ):
+        fd = blended(raw, veil_back)
+        assert np.abs(fd.decorrupt(squeezed).astype(int) - want).max() <= 1
+        assert len(fd.last_stats.blend_weights) == len(regressors)

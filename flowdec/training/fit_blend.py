@@ -7,13 +7,14 @@ The blend is fitted on the folder's own restorations under the folder's own trai
 protocols), never the evaluation code. Each clean frame of each ``--data`` collection is
 corrupted ``--variants`` times and also kept once as itself; the model (input blend off, its
 other settings as shipped) restores each as the first frame of an episode of its own, with its
-own start-noise seed; the five regressors are computed from the encoded, the restored and the
-agent's frame, and ``--pixels`` random pixels per frame of them and of the clean frame are kept.
-The MLP then minimises the mean log squared error of the blended pixels to the clean ones. A
-collection at another frame size (``flowdec collect --frame-size 224``) teaches the size term.
-``--no-block-features`` and ``--terms`` set :class:`~flowdec.input_blend.BlendConfig`'s
-``block_features`` and ``terms``; a ``--set-cache`` file holds the features of the config it
-was built with.
+own start-noise seed; the regressors are computed from the encoded, the restored, the
+canonicalised and the agent's frame, and ``--pixels`` random pixels per frame of them and of the
+clean frame are kept. The MLP then minimises the mean log squared error of the blended pixels to
+the clean ones. A collection at another frame size (``flowdec collect --frame-size 224``)
+teaches the size term. ``--no-block-features`` and ``--terms`` set
+:class:`~flowdec.input_blend.BlendConfig`'s ``block_features`` and ``terms`` (the first five
+regressors are always computed, ``veil`` and ``deblock`` only when named); a ``--set-cache`` file
+holds the features of the config it was built with.
 
 Examples (what the shipped folders' ``blend/`` were fitted with; see their model cards; the
 held-out one without ``raw``, which under that recipe learned to undo the contrast stretch)::
@@ -41,7 +42,7 @@ from flowdec.errors import ConfigError
 from flowdec.input_blend import (
     BLEND_SUBDIR,
     BLEND_TERMS,
-    NUM_TERMS,
+    FIRST_TERMS,
     BlendConfig,
     BlendNet,
     InputBlend,
@@ -76,7 +77,7 @@ def blend_training_set(
         pixels: pixels sampled per frame for the loss.
 
     Returns:
-        ``features`` (M, F) float32, ``regressors`` (M, pixels, 5, 3) float16, ``errors``
+        ``features`` (M, F) float32, ``regressors`` (M, pixels, K, 3) float16, ``errors``
         (M, pixels, 3) float16 (clean minus restored, 0-255 units), ``branches`` (M,) int64
         (indices into ``branch_names``; 0 is clean) and ``branch_names``, ``M = N (variants+1)``.
     """
@@ -103,13 +104,13 @@ def blend_training_set(
         ids = list(range(len(clean)))
         fd.reset_streams(ids, seeds=independent_seeds(seed, [k * chunk + j for j in ids]))
         restored = fd.restore_batch(seen, [None] * len(ids), ids).frames
-        source, gains, gates, stats = fd.prepare(seen)
+        source, gains, gates, stats, canonical = fd.prepare(seen)
         if stats is None:  # neither veil nor blend on: the statistics the blend will read
             stats = frame_features(source)
-        r = blend_regressors(source, restored, config, raw=seen)
+        r = blend_regressors(source, restored, config, raw=seen, canonical=canonical)
         feats.append(blend_features(stats, r, config, gains, gates, raw=seen))
         idx = rng.integers(0, h * w, (len(clean), pixels))
-        flat = r.reshape(len(clean), NUM_TERMS, h * w, 3)
+        flat = r.reshape(len(clean), config.num_regressors, h * w, 3)
         regs.append(
             np.take_along_axis(flat, idx[:, None, :, None], axis=2)
             .transpose(0, 2, 1, 3)
@@ -166,14 +167,15 @@ def fit_blend(
     feats = torch.from_numpy(data["features"]).float()
     regs = torch.from_numpy(data["regressors"])
     errs = torch.from_numpy(data["errors"])
-    if feats.shape[1] != config.num_features:
+    if feats.shape[1] != config.num_features or regs.shape[2] != config.num_regressors:
         raise ConfigError(
-            f"the training set has {feats.shape[1]} features per frame, the blend config "
-            f"{config.num_features} (block_features={config.block_features}): build the set "
-            "with the same config"
+            f"the training set has {feats.shape[1]} features and {regs.shape[2]} regressors per "
+            f"frame, the blend config {config.num_features} and {config.num_regressors} "
+            f"(block_features={config.block_features}, regressors={config.regressors}): build "
+            "the set with the same config"
         )
     mask = torch.from_numpy(config.term_mask)
-    net = BlendNet(config.hidden, config.num_features)
+    net = BlendNet(config.hidden, config.num_features, config.num_regressors)
     net.fit_normalisation(feats)
     perm = torch.randperm(len(feats), generator=torch.Generator().manual_seed(seed))
     n_val = int(len(feats) * val_share)
@@ -199,7 +201,8 @@ def fit_blend(
         w = torch.sigmoid(net(feats[rows])) * mask
         r, e = regs[rows].float(), errs[rows].float()
         fitted = _blended_error(w, r, e).numpy()
-        agent = torch.tensor([[1.0, 1.0, 1.0, 0.0, 1.0]]).expand(len(rows), NUM_TERMS)
+        agent = torch.from_numpy(config.weights_for(low=1, mid=1, high=1, raw=1))
+        agent = agent[None].expand(len(rows), -1)
         as_input = _blended_error(agent, r, e).numpy()
         as_restored = (e**2).mean(dim=(1, 2)).numpy()
     names = [str(x) for x in data["branch_names"]]
@@ -213,7 +216,11 @@ def fit_blend(
             "psnr_input": round(_psnr(as_input[m]), 2),
             "psnr_blend": round(_psnr(fitted[m]), 2),
             "median_weights": dict(
-                zip(BLEND_TERMS, np.round(np.median(w.numpy()[m], axis=0), 3).tolist(), strict=True)
+                zip(
+                    config.regressors,
+                    np.round(np.median(w.numpy()[m], axis=0), 3).tolist(),
+                    strict=True,
+                )
             ),
         }
     blend.record = {
@@ -266,7 +273,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         nargs="+",
         choices=BLEND_TERMS,
         default=list(BLEND_TERMS),
-        help="the regressors the blend may use (the others' weights are 0)",
+        help="the regressors the blend may use (the others' weights are 0; the first five are "
+        "always computed, veil and deblock only when named)",
     )
     p.add_argument("--epochs", type=int, default=150)
     p.add_argument("--lr", type=float, default=2e-3)
@@ -309,8 +317,12 @@ def run(args: argparse.Namespace) -> int:
         frames_per *= len(args.data)
     if len(frames_per) != len(args.data):
         raise ConfigError(f"--frames gives {len(frames_per)} counts for {len(args.data)} --data")
+    later = tuple(t for t in BLEND_TERMS[len(FIRST_TERMS) :] if t in args.terms)
     config = BlendConfig(
-        hidden=args.hidden, block_features=args.block_features, terms=tuple(args.terms)
+        hidden=args.hidden,
+        block_features=args.block_features,
+        regressors=FIRST_TERMS + later,
+        terms=tuple(args.terms),
     )
     wall0 = time.perf_counter()
     cache = Path(args.set_cache) if args.set_cache else None
