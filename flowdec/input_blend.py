@@ -214,11 +214,12 @@ def _split(x: np.ndarray, side: int, sigmas: tuple[float, ...]) -> list[np.ndarr
 
 
 def reapplied_jpeg(frame: np.ndarray, quality: int, stride: int) -> np.ndarray:
-    """(H, W, 3) uint8 -> (H, W, 3) float32: the mean of ``frame`` JPEG-compressed at
+    """(H, W, 3) uint8 RGB -> (H, W, 3) float32 RGB: the mean of ``frame`` JPEG-compressed at
     ``quality`` on its 8-pixel grid shifted by every ``stride`` pixels in each direction
-    (OpenCV's encoder, reflected borders)."""
+    (OpenCV's encoder, which reads BGR, so that its luma is the frame's; reflected borders)."""
     h, w = frame.shape[:2]
-    padded = cv2.copyMakeBorder(frame, 8, 8, 8, 8, cv2.BORDER_REFLECT_101)
+    bgr = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
+    padded = cv2.copyMakeBorder(bgr, 8, 8, 8, 8, cv2.BORDER_REFLECT_101)
     total = np.zeros((h, w, 3), dtype=np.float32)
     shifts = [(dy, dx) for dy in range(0, 8, stride) for dx in range(0, 8, stride)]
     for dy, dx in shifts:
@@ -227,7 +228,7 @@ def reapplied_jpeg(frame: np.ndarray, quality: int, stride: int) -> np.ndarray:
         if not ok:
             raise FrameError("OpenCV could not JPEG-encode a frame for the deblock term")
         total += cv2.imdecode(buf, cv2.IMREAD_COLOR)[dy : dy + h, dx : dx + w]
-    return total / len(shifts)
+    return cv2.cvtColor(total / len(shifts), cv2.COLOR_BGR2RGB)
 
 
 def blend_regressors(

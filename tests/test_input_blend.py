@@ -342,10 +342,13 @@ def test_the_deblock_term_lifts_a_jpeg_frame_and_is_zero_where_no_grid_shows():
     deblocked = np.clip(np.rint(blocky + regs[:, BLEND_TERMS.index("deblock")]), 0, 255)
     assert psnr(deblocked, clean) > psnr(blocky, clean) + 0.3
     assert np.abs(blend_regressors(clean, clean, cfg)[:, BLEND_TERMS.index("deblock")]).max() == 0
-    flat = np.full((40, 48, 3), 90, np.uint8)
-    again = reapplied_jpeg(flat, quality=50, stride=4)
-    assert again.shape == (40, 48, 3) and again.dtype == np.float32
-    assert np.abs(again - flat).max() <= 1.0  # JPEG keeps a flat frame
+    # one unshifted encoding is the frame's own RGB JPEG (blocks are coded independently; the
+    # chroma upsampling reads across the last block's edge, where the borders differ)
+    frame = camera_like(1, 48, seed=3)[0][:, :32].copy()
+    own = cv2.cvtColor(jpeg(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)[None], 30)[0], cv2.COLOR_BGR2RGB)
+    once = reapplied_jpeg(frame, quality=30, stride=8)
+    assert once.shape == (48, 32, 3) and once.dtype == np.float32
+    assert np.abs(once - own)[:40, :24].max() <= 0.5
 
 
 def test_the_veil_term_takes_back_the_veil_correction_and_keeps_the_stretch():
