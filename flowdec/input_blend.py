@@ -237,11 +237,13 @@ def blend_regressors(
     config: BlendConfig,
     raw: np.ndarray | None = None,
     canonical: np.ndarray | None = None,
+    grid: np.ndarray | None = None,
 ) -> np.ndarray:
     """(B, H, W, 3) uint8 encoded (``source``), ``restored``, agent's (``raw``, default
     ``source``) and canonicalised (``canonical``: before the veil correction, default
     ``source``) frames -> (B, K, H, W, 3) float32 regressors (0-255 units), in the order of
-    ``config.regressors``."""
+    ``config.regressors``. ``grid``: the (B, 4) :func:`block_grid_features` of ``raw``, when
+    already computed."""
     raw = source if raw is None else raw
     canonical = source if canonical is None else canonical
     _check_frames(source=source, restored=restored, raw=raw, canonical=canonical)
@@ -249,8 +251,8 @@ def blend_regressors(
     names = c.regressors
     deblock = np.zeros(len(source), dtype=bool)
     if "deblock" in names:
-        luma = block_grid_features(raw)[:, :2].mean(axis=1)
-        deblock = luma > c.deblock_gate
+        grid = block_grid_features(raw) if grid is None else grid
+        deblock = grid[:, :2].mean(axis=1) > c.deblock_gate
     out = np.zeros((len(source), len(names), *source.shape[1:]), dtype=np.float32)
     for i, (x, y) in enumerate(zip(source, restored, strict=True)):
         xf = x.astype(np.float32)
@@ -310,10 +312,12 @@ def blend_features(
     gains: np.ndarray | None = None,
     gates: np.ndarray | None = None,
     raw: np.ndarray | None = None,
+    grid: np.ndarray | None = None,
 ) -> np.ndarray:
     """(B, 72) frame statistics, (B, K, H, W, 3) regressors, (B,) contrast gains (default 1)
     and veil gates (default 0), and with ``config.block_features`` the (B, H, W, 3) uint8
-    agent's frames -> (B, ``config.num_features``)."""
+    agent's frames (or their (B, 4) :func:`block_grid_features`, ``grid``) -> (B,
+    ``config.num_features``)."""
     n = len(frame_stats)
     if regressors.shape[:2] != (n, config.num_regressors):
         raise FrameError(
@@ -328,12 +332,14 @@ def blend_features(
     extra = np.stack([np.log(np.maximum(gains, 1e-6)), gates], axis=1)
     parts = [frame_stats, energy, side, extra]
     if config.block_features:
-        if raw is None or raw.shape[:3] != regressors.shape[:1] + regressors.shape[2:4]:
-            got = None if raw is None else raw.shape
-            raise FrameError(
-                f"block features need the agent's frames beside the regressors, got {got}"
-            )
-        parts.append(block_grid_features(raw))
+        if grid is None:
+            if raw is None or raw.shape[:3] != regressors.shape[:1] + regressors.shape[2:4]:
+                got = None if raw is None else raw.shape
+                raise FrameError(
+                    f"block features need the agent's frames beside the regressors, got {got}"
+                )
+            grid = block_grid_features(raw)
+        parts.append(grid)
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
@@ -394,7 +400,12 @@ class InputBlend(LearnedHead):
                 f"{frame_stats.shape}"
             )
         raw = source if raw is None else raw
-        regs = blend_regressors(source, restored, self.config, raw, canonical)
-        feats = blend_features(frame_stats, regs, self.config, gains, gates, raw)
+        c = self.config
+        grid = None
+        if c.block_features or "deblock" in c.regressors:
+            _check_frames(raw=raw, source=source)
+            grid = block_grid_features(raw)  # read once, by the features and the deblock gate
+        regs = blend_regressors(source, restored, c, raw, canonical, grid)
+        feats = blend_features(frame_stats, regs, c, gains, gates, raw, grid)
         w = self.weights(feats)
         return combine(restored, regs, w.astype(np.float32)), w

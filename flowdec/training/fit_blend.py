@@ -48,6 +48,7 @@ from flowdec.input_blend import (
     InputBlend,
     blend_features,
     blend_regressors,
+    block_grid_features,
 )
 from flowdec.training.protocols import corrupt_frames, model_protocol, protocol_corruptor
 from flowdec.veil import frame_features
@@ -107,8 +108,9 @@ def blend_training_set(
         source, gains, gates, stats, canonical = fd.prepare(seen)
         if stats is None:  # neither veil nor blend on: the statistics the blend will read
             stats = frame_features(source)
-        r = blend_regressors(source, restored, config, raw=seen, canonical=canonical)
-        feats.append(blend_features(stats, r, config, gains, gates, raw=seen))
+        grid = block_grid_features(seen)
+        r = blend_regressors(source, restored, config, seen, canonical, grid)
+        feats.append(blend_features(stats, r, config, gains, gates, seen, grid))
         idx = rng.integers(0, h * w, (len(clean), pixels))
         flat = r.reshape(len(clean), config.num_regressors, h * w, 3)
         regs.append(
