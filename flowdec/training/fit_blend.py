@@ -20,7 +20,7 @@ Examples (what the shipped folders' ``blend/`` were fitted with; see their model
 held-out one without ``raw``, which under that recipe learned to undo the contrast stretch)::
 
     flowdec fit-blend --model flowdec/pretrained/flowdec-miniworld-128-family \\
-        --data data/pairs-train data/pairs-train-224 --frames 3000 1000 --variants 2
+        --data data/pairs-train data/pairs-train-224 --frames 3000 2000 --variants 2
     flowdec fit-blend --model flowdec/pretrained/flowdec-miniworld-128 \\
         --data data/pairs-train data/pairs-train-224 --frames 3000 1000 --variants 2 \\
         --terms low mid high smooth
