@@ -366,9 +366,10 @@ def _load_veil(folder):
 
 
 def _save_blend(folder):
-    from flowdec.input_blend import BlendConfig, BlendNet, InputBlend
+    from flowdec.input_blend import BlendConfig, InputBlend
 
-    InputBlend(BlendNet(8), BlendConfig(hidden=8)).save(folder)
+    config = BlendConfig(hidden=8)
+    InputBlend(InputBlend.build_net(config), config).save(folder)
 
 
 def _load_blend(folder):

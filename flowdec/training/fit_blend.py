@@ -44,7 +44,6 @@ from flowdec.input_blend import (
     BLEND_TERMS,
     FIRST_TERMS,
     BlendConfig,
-    BlendNet,
     InputBlend,
     blend_features,
     blend_regressors,
@@ -177,7 +176,7 @@ def fit_blend(
             "the set with the same config"
         )
     mask = torch.from_numpy(config.term_mask)
-    net = BlendNet(config.hidden, config.num_features, config.num_regressors)
+    net = InputBlend.build_net(config)
     net.fit_normalisation(feats)
     perm = torch.randperm(len(feats), generator=torch.Generator().manual_seed(seed))
     n_val = int(len(feats) * val_share)
