@@ -165,12 +165,11 @@ class BlendConfig(ConfigBase):
         """(K,) float32: 1 for each regressor in :attr:`terms`."""
         return np.float32([t in self.terms for t in self.regressors])
 
-    def weights_for(self, **named: float) -> np.ndarray:
-        """(K,) float32 weights: ``named`` ones for the regressors named, 0 for the others."""
-        unknown = set(named) - set(self.regressors)
-        if unknown:
-            raise ConfigError(f"{sorted(unknown)} are not among the regressors {self.regressors}")
-        return np.float32([named.get(t, 0.0) for t in self.regressors])
+    @property
+    def reads_block_grid(self) -> bool:
+        """Whether the blend reads :func:`block_grid_features` (as features or as the
+        ``deblock`` gate)."""
+        return self.block_features or "deblock" in self.regressors
 
 
 class BlendNet(FeatureMLP):
@@ -402,7 +401,7 @@ class InputBlend(LearnedHead):
         raw = source if raw is None else raw
         c = self.config
         grid = None
-        if c.block_features or "deblock" in c.regressors:
+        if c.reads_block_grid:
             _check_frames(raw=raw, source=source)
             grid = block_grid_features(raw)  # read once, by the features and the deblock gate
         regs = blend_regressors(source, restored, c, raw, canonical, grid)

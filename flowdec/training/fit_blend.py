@@ -107,7 +107,7 @@ def blend_training_set(
         source, gains, gates, stats, canonical = fd.prepare(seen)
         if stats is None:  # neither veil nor blend on: the statistics the blend will read
             stats = frame_features(source)
-        grid = block_grid_features(seen)
+        grid = block_grid_features(seen) if config.reads_block_grid else None
         r = blend_regressors(source, restored, config, seen, canonical, grid)
         feats.append(blend_features(stats, r, config, gains, gates, seen, grid))
         idx = rng.integers(0, h * w, (len(clean), pixels))
@@ -202,8 +202,9 @@ def fit_blend(
         w = torch.sigmoid(net(feats[rows])) * mask
         r, e = regs[rows].float(), errs[rows].float()
         fitted = _blended_error(w, r, e).numpy()
-        agent = torch.from_numpy(config.weights_for(low=1, mid=1, high=1, raw=1))
-        agent = agent[None].expand(len(rows), -1)
+        # the agent's frame: all of the encoded frame's bands and the raw term
+        agent = torch.tensor([[t in ("low", "mid", "high", "raw") for t in config.regressors]])
+        agent = agent.float().expand(len(rows), -1)
         as_input = _blended_error(agent, r, e).numpy()
         as_restored = (e**2).mean(dim=(1, 2)).numpy()
     names = [str(x) for x in data["branch_names"]]
