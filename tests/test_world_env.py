@@ -231,3 +231,30 @@ def test_bad_inputs_raise_typed_errors(env):
         fresh.step(A.FORWARD_25)
     with pytest.raises(ConfigError, match="Episode"):
         fresh.reset({"episode_id": 1})
+
+
+def test_geodesic_distance_is_finite_in_pockets_the_navigable_grid_leaves_out(env):
+    """A collision-free spot behind furniture, off the grid's clearance margin, still has a
+    geodesic distance (the agent can stand there, so the metrics need one)."""
+    from evaluation.world.navgrid import NavGrid, collides
+
+    ep = generate_episodes("house-10014", 1, stream=9, prefix="test")[0]
+    goal = np.array([ep.goal_position[0], ep.goal_position[2]])
+    strict = env.navgrid(ep.scene_id)
+    loose = NavGrid(strict.scene, clearance=0.0)
+    cells = loose.navigable_centres()
+    pocket = cells[~np.isfinite(strict.distance_field(goal)(cells))]
+    assert len(pocket), "house-10014 has cells only the agent-disc grid reaches"
+    x, z = pocket[0]
+    # the agent disc fits there: the env's collision rule lets the agent stand on it
+    assert not collides(pocket[:1], strict.agent_radius, strict.segments, strict.circles)[0]
+    env.reset(ep)
+    d = env.geodesic_distance((x, 0.0, z))
+    assert math.isfinite(d)
+    assert d >= np.linalg.norm(pocket[0] - goal) - 1e-9
+    assert d == pytest.approx(float(loose.distance_field(goal)(pocket[:1])[0]))
+    # positions the navigable grid reaches keep its distance
+    on_grid = strict.navigable_centres()[:1]
+    assert env.geodesic_distance((on_grid[0, 0], 0.0, on_grid[0, 1])) == pytest.approx(
+        float(strict.distance_field(goal)(on_grid)[0])
+    )

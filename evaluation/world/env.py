@@ -328,6 +328,7 @@ class VLNEnv:
         self._world = None
         self._grids: OrderedDict[str, NavGrid] = OrderedDict()
         self._fields: OrderedDict[str, DistanceField] = OrderedDict()
+        self._loose_fields: OrderedDict[str, DistanceField] = OrderedDict()
         self.scene: Scene | None = None
         self.episode: Episode | None = None
         self._pos = np.zeros(2)
@@ -363,6 +364,20 @@ class VLNEnv:
         self._fields.move_to_end(key)
         return self._fields[key]
 
+    def _loose_field_for(self, episode: Episode) -> DistanceField:
+        """The goal's distance field on a grid without the clearance margin (the agent disc alone,
+        the collision rule itself), for positions the agent reached that the navigable grid does
+        not cover: pockets behind furniture whose way in is narrower than the margin allows."""
+        key = f"{episode.scene_id}|{episode.goal_position}"
+        if key not in self._loose_fields:
+            goal = np.array([episode.goal_position[0], episode.goal_position[2]])
+            grid = NavGrid(self.navgrid(episode.scene_id).scene, clearance=0.0)
+            self._loose_fields[key] = grid.distance_field(goal)
+            while len(self._loose_fields) > 16:
+                self._loose_fields.popitem(last=False)
+        self._loose_fields.move_to_end(key)
+        return self._loose_fields[key]
+
     @property
     def distance_field(self) -> DistanceField:
         """Geodesic distance field to the current episode's goal."""
@@ -395,7 +410,12 @@ class VLNEnv:
 
     def geodesic_distance(self, position=None) -> float:
         """Geodesic distance in metres from ``position`` ((x, y, z); the agent's by default) to
-        the current episode's goal; inf when unreachable."""
+        the current episode's goal; inf when unreachable.
+
+        The distance is the navigable grid's (with its clearance margin). A position the agent can
+        stand on but that grid does not reach (a pocket behind furniture: 99 cells of
+        house-10014) is measured on the agent's own collision grid instead, without the margin.
+        """
         if position is None:
             p = self._pos
         else:
@@ -403,7 +423,10 @@ class VLNEnv:
             if p3.shape != (3,):
                 raise ConfigError(f"position must be (x, y, z), got shape {p3.shape}")
             p = p3[[0, 2]]
-        return float(self.distance_field(p[None])[0])
+        d = float(self.distance_field(p[None])[0])
+        if math.isinf(d):
+            d = float(self._loose_field_for(self.episode)(p[None])[0])
+        return d
 
     # --- episode ------------------------------------------------------------------------
     def _ensure_world(self, scene: Scene) -> None:
