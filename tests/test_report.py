@@ -100,3 +100,17 @@ def test_report_with_several_severities_and_seeds(tmp_path):
     assert "Fog@1" in header and "Fog@3" in header
     summaries = load_run(tmp_path)
     assert all(s.n == 4 for s in summaries.values())  # 2 episodes x 2 seeds pooled
+
+
+def test_report_header_names_every_code_version_of_a_resumed_run():
+    from evaluation.harness.report import _code_line
+
+    first = {"commit": "aaa", "dirty": False}
+    manifest = {"code": first, "invocations": [{"code": first, "workers": 1}]}
+    assert _code_line(manifest) == "code aaa"
+    manifest["invocations"].append(
+        {"code": {"commit": "bbb", "dirty": True}, "allow_code_change": True, "workers": 1}
+    )
+    line = _code_line(manifest)
+    assert line.startswith("code aaa, resumed with code bbb (uncommitted changes)")
+    assert "--allow-code-change" in line

@@ -62,6 +62,25 @@ STRIP_COLUMNS = 6
 REFERENCE_METHODS = ("flowdec", "flowdec-c1")
 
 
+def _code_line(manifest: dict) -> str:
+    """ "code <commit>", with the later commits of a run resumed under ``--allow-code-change``."""
+
+    def name(code: dict) -> str:
+        return (code.get("commit") or "unknown") + (
+            " (uncommitted changes)" if code.get("dirty") else ""
+        )
+
+    first = name(manifest.get("code", {}))
+    later = []
+    for inv in manifest.get("invocations", []):
+        c = name(inv.get("code", {}))
+        if inv.get("allow_code_change") and c != first and c not in later:
+            later.append(c)
+    if not later:
+        return f"code {first}"
+    return f"code {first}, resumed with code {', '.join(later)} (`--allow-code-change`)"
+
+
 def method_label(name: str) -> str:
     return METHOD_NAMES.get(name, name)
 
@@ -692,7 +711,6 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
         if p:
             figs.append(("Top-down trajectories, wrapped vs unwrapped", p))
 
-    code = data.manifest.get("code", {})
     n_eps = {
         data.label(cs): (
             data.get(data.methods[0], *cs).n
@@ -704,8 +722,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
     lines = [
         f"# FlowDec benchmark report: {data.agent}",
         "",
-        f"- Run folder: `{run_dir}`; code {code.get('commit') or 'unknown'}"
-        + (" (uncommitted changes)" if code.get("dirty") else ""),
+        f"- Run folder: `{run_dir}`; {_code_line(data.manifest)}",
         f"- Agent `{data.agent}`; methods: {', '.join(method_label(m) for m in data.methods)}",
         f"- Split `{cfg.get('split')}`, frame size {cfg.get('frame_size')}, turn unit "
         f"{cfg.get('turn_unit')} deg, seeds {cfg.get('seeds')}"
@@ -912,12 +929,10 @@ def write_fidelity_report(run_dir: str | Path, out_dir: str | Path | None = None
     out_dir.mkdir(parents=True, exist_ok=True)
     data = load_fidelity_data(run_dir)
     cfg = data.manifest.get("config", {})
-    code = data.manifest.get("code", {})
     lines = [
         f"# FlowDec benchmark report: {data.agent} (decision fidelity only)",
         "",
-        f"- Run folder: `{run_dir}`; code {code.get('commit') or 'unknown'}"
-        + (" (uncommitted changes)" if code.get("dirty") else ""),
+        f"- Run folder: `{run_dir}`; {_code_line(data.manifest)}",
         f"- Split `{cfg.get('split')}`, frame size {cfg.get('frame_size')}, step cap "
         f"{cfg.get('max_steps')}, seeds {cfg.get('seeds')}; methods: "
         f"{', '.join(method_label(m) for m in data.methods)}",
