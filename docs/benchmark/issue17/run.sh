@@ -12,6 +12,7 @@
 #   METHODS  arms (none = unwrapped)        WORKERS  worker processes (1 thread each)
 #   BACKEND  FlowDec's backend: torch (default) or onnxruntime (the same records within
 #            tolerance, about half the time per frame; docs/benchmark/backends/)
+#   ALLOW_CODE_CHANGE=1  resume a folder written by another commit (recorded in its manifest)
 set -euo pipefail
 OUT=${1:?usage: run.sh OUT [fidelity|closed-loop|all]}
 WHAT=${2:-all}
@@ -31,6 +32,7 @@ COMMON=(--agent lm-agent --decorruptors "$METHODS"
         --decorruptor-arg flowdec.backend="$BACKEND" --decorruptor-arg flowdec-c1.backend="$BACKEND"
         --corruptions destructive --severities 3 --max-steps 500
         --workers "$WORKERS" --threads 1 --no-progress)
+if [[ ${ALLOW_CODE_CHANGE:-0} == 1 ]]; then COMMON+=(--allow-code-change); fi
 for split in $SPLITS; do
   if [[ $WHAT == fidelity || $WHAT == all ]]; then
     "$PY" -m evaluation.harness.cli "${COMMON[@]}" --split "$split" \
