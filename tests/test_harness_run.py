@@ -81,6 +81,29 @@ def test_resume_refuses_a_different_config(tmp_path):
         run_eval(fake_config(num_episodes=2), tmp_path, progress=False)
 
 
+def test_resume_with_more_episodes_of_the_same_list_keeps_the_finished_ones(tmp_path):
+    import json
+
+    small = fake_config(num_episodes=2, clean_num_episodes=2)
+    run_eval(small, tmp_path / "grown", progress=False)
+    more = fake_config(num_episodes=3, clean_num_episodes=4)
+    grown = run_eval(more, tmp_path / "grown", progress=False)
+    assert grown.skipped == 3 * (2 + 2 + 2) and grown.ran == grown.planned - grown.skipped
+    full = run_eval(more, tmp_path / "full", progress=False)
+    assert comparable(ResultStore(tmp_path / "grown").records()) == comparable(
+        ResultStore(tmp_path / "full").records()
+    )
+    manifest = json.loads((tmp_path / "grown" / "manifest.json").read_text())
+    assert manifest["config"]["num_episodes"] == 3 and len(manifest["units"]) == full.planned
+    assert manifest["invocations"][-1]["episodes_grown"] == [
+        "num_episodes: 2 -> 3",
+        "clean_num_episodes: 2 -> 4",
+    ]
+    # growing is no way round the other checks
+    with pytest.raises(ConfigError, match="different config"):
+        run_eval(fake_config(num_episodes=4, severities=(2,)), tmp_path / "grown", progress=False)
+
+
 def test_two_workers_give_the_same_results_as_one(tmp_path):
     cfg = fake_config(decorruptors=("none", "test_harness_fakes:Darken"))
     run_eval(cfg, tmp_path / "one", workers=1, progress=False)

@@ -193,6 +193,33 @@ def episode_differences(old: list[Any], new: list[Any]) -> list[str]:
     return out
 
 
+#: config keys a resumed run may raise: more episodes of the same list, nothing else
+GROWABLE_KEYS: tuple[str, ...] = ("num_episodes", "clean_num_episodes")
+
+
+def episodes_grown(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """``"key: old -> new"`` when ``new`` only asks for more episodes than ``old`` (episode
+    counts raised, the old episode list a prefix of the new one, every other config key equal),
+    else ``[]``. Results are keyed by arm and episode, so the finished ones stay valid."""
+    old_cfg, new_cfg = old.get("config") or {}, new["config"]
+    others = set(old_cfg) | set(new_cfg)
+    others -= set(GROWABLE_KEYS)
+    if any(old_cfg.get(k, "<absent>") != new_cfg.get(k, "<absent>") for k in others):
+        return []
+    grown = []
+    for key in GROWABLE_KEYS:
+        a, b = old_cfg.get(key), new_cfg.get(key)
+        if a == b:
+            continue
+        if not (isinstance(a, int) and isinstance(b, int) and b > a):
+            return []
+        grown.append(f"{key}: {a} -> {b}")
+    old_eps, new_eps = old.get("episodes") or [], new["episodes"]
+    if not grown or len(new_eps) < len(old_eps) or new_eps[: len(old_eps)] != old_eps:
+        return []
+    return grown
+
+
 def write_or_check_manifest(
     run_dir: Path,
     manifest: dict[str, Any],
@@ -202,8 +229,10 @@ def write_or_check_manifest(
 ) -> dict[str, Any]:
     """Write the manifest, or check that an existing one has the same config, episodes,
     checkpoints and code (so a resumed run never mixes results of two models or two code
-    versions); each invocation (time, code version, workers, whether a code change was
-    allowed) is appended to ``invocations``. The file is replaced atomically.
+    versions). A run may be resumed with more episodes of the same list
+    (:func:`episodes_grown`; recorded as the invocation's ``episodes_grown``). Each invocation
+    (time, code version, workers, whether a code change was allowed) is appended to
+    ``invocations``. The file is replaced atomically.
 
     Raises:
         ConfigError: the existing manifest differs (the message names the keys or files), or
@@ -218,6 +247,10 @@ def write_or_check_manifest(
     }
     if path.exists():
         old = read_manifest(run_dir)
+        grown = episodes_grown(old, manifest)
+        if grown:
+            old = {**old, **{k: manifest[k] for k in ("config", "episodes", "units")}}
+            invocation["episodes_grown"] = grown
         differences = {
             "config": config_differences(old.get("config") or {}, manifest["config"]),
             "episodes": episode_differences(old.get("episodes") or [], manifest["episodes"]),
