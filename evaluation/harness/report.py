@@ -63,7 +63,8 @@ REFERENCE_METHODS = ("flowdec", "flowdec-c1")
 
 
 def _code_line(manifest: dict) -> str:
-    """ "code <commit>", with the later commits of a run resumed under ``--allow-code-change``."""
+    """The header's code line: the run's commit, then those of any resumption under
+    ``--allow-code-change``."""
 
     def name(code: dict) -> str:
         return (code.get("commit") or "unknown") + (
