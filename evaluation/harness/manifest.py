@@ -202,20 +202,20 @@ def episodes_grown(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     counts raised, the old episode list a prefix of the new one, every other config key equal),
     else ``[]``. Results are keyed by arm and episode, so the finished ones stay valid."""
     old_cfg, new_cfg = old.get("config") or {}, new["config"]
-    others = set(old_cfg) | set(new_cfg)
-    others -= set(GROWABLE_KEYS)
-    if any(old_cfg.get(k, "<absent>") != new_cfg.get(k, "<absent>") for k in others):
+    changed = [k for k in GROWABLE_KEYS if old_cfg.get(k) != new_cfg.get(k)]
+    if not changed or config_differences(
+        {k: v for k, v in old_cfg.items() if k not in GROWABLE_KEYS},
+        {k: v for k, v in new_cfg.items() if k not in GROWABLE_KEYS},
+    ):
         return []
     grown = []
-    for key in GROWABLE_KEYS:
+    for key in changed:
         a, b = old_cfg.get(key), new_cfg.get(key)
-        if a == b:
-            continue
         if not (isinstance(a, int) and isinstance(b, int) and b > a):
             return []
         grown.append(f"{key}: {a} -> {b}")
     old_eps, new_eps = old.get("episodes") or [], new["episodes"]
-    if not grown or len(new_eps) < len(old_eps) or new_eps[: len(old_eps)] != old_eps:
+    if len(new_eps) < len(old_eps) or new_eps[: len(old_eps)] != old_eps:
         return []
     return grown
 

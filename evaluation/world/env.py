@@ -328,7 +328,6 @@ class VLNEnv:
         self._world = None
         self._grids: OrderedDict[str, NavGrid] = OrderedDict()
         self._fields: OrderedDict[str, DistanceField] = OrderedDict()
-        self._loose_fields: OrderedDict[str, DistanceField] = OrderedDict()
         self.scene: Scene | None = None
         self.episode: Episode | None = None
         self._pos = np.zeros(2)
@@ -354,29 +353,22 @@ class VLNEnv:
         self._grids.move_to_end(scene_id)
         return self._grids[scene_id]
 
-    def _field_for(self, episode: Episode) -> DistanceField:
-        key = f"{episode.scene_id}|{episode.goal_position}"
+    def _field_for(self, episode: Episode, loose: bool = False) -> DistanceField:
+        """The goal's distance field, cached; ``loose`` on a grid without the clearance margin
+        (the agent disc alone, the collision rule itself), for positions the agent reached that
+        the navigable grid does not cover: pockets behind furniture whose way in is narrower
+        than the margin allows."""
+        key = f"{episode.scene_id}|{episode.goal_position}" + ("|loose" if loose else "")
         if key not in self._fields:
             goal = np.array([episode.goal_position[0], episode.goal_position[2]])
-            self._fields[key] = self.navgrid(episode.scene_id).distance_field(goal)
+            grid = self.navgrid(episode.scene_id)
+            if loose:
+                grid = NavGrid(grid.scene, clearance=0.0)
+            self._fields[key] = grid.distance_field(goal)
             while len(self._fields) > 256:
                 self._fields.popitem(last=False)
         self._fields.move_to_end(key)
         return self._fields[key]
-
-    def _loose_field_for(self, episode: Episode) -> DistanceField:
-        """The goal's distance field on a grid without the clearance margin (the agent disc alone,
-        the collision rule itself), for positions the agent reached that the navigable grid does
-        not cover: pockets behind furniture whose way in is narrower than the margin allows."""
-        key = f"{episode.scene_id}|{episode.goal_position}"
-        if key not in self._loose_fields:
-            goal = np.array([episode.goal_position[0], episode.goal_position[2]])
-            grid = NavGrid(self.navgrid(episode.scene_id).scene, clearance=0.0)
-            self._loose_fields[key] = grid.distance_field(goal)
-            while len(self._loose_fields) > 16:
-                self._loose_fields.popitem(last=False)
-        self._loose_fields.move_to_end(key)
-        return self._loose_fields[key]
 
     @property
     def distance_field(self) -> DistanceField:
@@ -425,7 +417,7 @@ class VLNEnv:
             p = p3[[0, 2]]
         d = float(self.distance_field(p[None])[0])
         if math.isinf(d):
-            d = float(self._loose_field_for(self.episode)(p[None])[0])
+            d = float(self._field_for(self.episode, loose=True)(p[None])[0])
         return d
 
     # --- episode ------------------------------------------------------------------------
